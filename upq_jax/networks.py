@@ -1,0 +1,129 @@
+"""Flax modules: an MLP torso, the tanh-Gaussian actor head and the twin-Q critic.
+
+Parameters of an ensemble are these modules' parameters stacked on a leading member axis
+(see `upq_jax.ensemble.init_members` / `apply_members`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+LOG_STD_MIN = -20.0
+LOG_STD_MAX = 2.0
+
+# PyTorch's (and rlkit's fan-in) default: U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
+_hidden_init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
+
+
+def _uniform(scale: float):
+    def init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, -scale, scale)
+
+    return init
+
+
+class MLP(nn.Module):
+    """relu MLP: ``x [..., D] -> [..., out_dim]``; the output layer starts near zero."""
+
+    hidden: Sequence[int]
+    out_dim: int
+    out_init_scale: float = 3e-3
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        for width in self.hidden:
+            x = nn.relu(nn.Dense(width, kernel_init=_hidden_init)(x))
+        init = _uniform(self.out_init_scale)
+        return nn.Dense(self.out_dim, kernel_init=init, bias_init=init)(x)
+
+
+class Actor(nn.Module):
+    """Tanh-Gaussian policy head: ``obs [..., O] -> (mu [..., A], log_std [..., A])``.
+
+    log_std is clipped to [LOG_STD_MIN, LOG_STD_MAX]; actions are tanh of a Gaussian sample.
+    """
+
+    action_dim: int
+    hidden: Sequence[int] = (256, 256)
+
+    @nn.compact
+    def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        out = MLP(self.hidden, 2 * self.action_dim)(obs)
+        mu, log_std = jnp.split(out, 2, axis=-1)
+        return mu, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+
+
+class TwinCritic(nn.Module):
+    """Two independent Q heads: ``(obs [..., O], action [..., A]) -> q [2, ...]``."""
+
+    hidden: Sequence[int] = (256, 256)
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        heads = nn.vmap(
+            MLP,
+            variable_axes={"params": 0},
+            split_rngs={"params": True},
+            in_axes=None,
+            out_axes=0,
+            axis_size=2,
+        )(self.hidden, 1)
+        return heads(jnp.concatenate([obs, action], axis=-1))[..., 0]
+
+
+class DensityRatioNet(nn.Module):
+    """Off2OnRL's density-ratio net: ``(obs, action) -> w [...] >= 0`` (relu output, bias 1)."""
+
+    hidden: Sequence[int] = (256, 256)
+
+    @nn.compact
+    def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
+        x = jnp.concatenate([obs, action], axis=-1)
+        for width in self.hidden:
+            x = nn.relu(nn.Dense(width, kernel_init=_hidden_init)(x))
+        out = nn.Dense(1, kernel_init=_uniform(3e-3), bias_init=nn.initializers.constant(1.0))(x)
+        return nn.relu(out[..., 0])
+
+
+@dataclasses.dataclass(frozen=True)
+class AgentSpec:
+    """Static description of one actor-critic agent (hashable; safe as a static jit argument)."""
+
+    obs_dim: int
+    action_dim: int
+    hidden: tuple[int, ...] = (256, 256)
+
+    def __post_init__(self):
+        if self.obs_dim <= 0 or self.action_dim <= 0:
+            raise ValueError(
+                f"AgentSpec needs positive obs_dim and action_dim, got {self.obs_dim}, "
+                f"{self.action_dim}"
+            )
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+
+    @property
+    def actor(self) -> Actor:
+        return Actor(self.action_dim, self.hidden)
+
+    @property
+    def critic(self) -> TwinCritic:
+        return TwinCritic(self.hidden)
+
+    def init_actor(self, key: jax.Array):
+        return self.actor.init(key, jnp.zeros((1, self.obs_dim)))["params"]
+
+    def init_critic(self, key: jax.Array):
+        return self.critic.init(
+            key, jnp.zeros((1, self.obs_dim)), jnp.zeros((1, self.action_dim))
+        )["params"]
+
+    def actor_apply(self, params, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+        return self.actor.apply({"params": params}, obs)
+
+    def critic_apply(self, params, obs: jax.Array, action: jax.Array) -> jax.Array:
+        return self.critic.apply({"params": params}, obs, action)
