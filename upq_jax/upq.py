@@ -184,6 +184,30 @@ def _check(state: UPQState, batch: Transition, hparams: UPQHParams) -> None:
             )
 
 
+def td_target(
+    state: UPQState,
+    batch: Transition,
+    next_action: jax.Array,
+    next_log_prob: jax.Array,
+    hparams: UPQHParams,
+) -> tuple[jax.Array, jax.Array]:
+    """Eq. 3-4 for a' = next_action ``[B, A]`` ~ pi_E(s') with log pi_E(a'|s') ``[B]``.
+
+    Returns (y, U): the regression target, ``[N, B]`` in "member" mode or ``[1, B]`` in
+    "ensemble" mode (gradient-stopped), and the uncertainty U(s', a') ``[B]``.
+    """
+    spec = state.config.spec
+    q_next = member_q(
+        apply_members(spec.critic_apply, state.target_critic, batch.next_obs, next_action)
+    )  # [N, B]
+    u_next = uncertainty(q_next)
+    v_next = q_next if state.config.target == "member" else ensemble_q(q_next)[None]
+    v_next = v_next - jnp.exp(state.log_alpha) * next_log_prob - hparams.beta * u_next
+    not_done = 1.0 - batch.terminated.astype(jnp.float32)
+    y = batch.reward + hparams.gamma * not_done * v_next
+    return jax.lax.stop_gradient(y), u_next
+
+
 def update(
     state: UPQState, batch: Transition, key: jax.Array, hparams: UPQHParams
 ) -> tuple[UPQState, dict[str, jax.Array]]:
@@ -193,18 +217,12 @@ def update(
     official Off2OnRL trainer does.
     """
     _check(state, batch, hparams)
-    cfg, spec = state.config, state.config.spec
+    spec = state.config.spec
     k_next, k_pi = jax.random.split(key)
     alpha = jnp.exp(state.log_alpha)
-    not_done = 1.0 - batch.terminated.astype(jnp.float32)
 
-    # Eq. 4: pessimistic target from a' ~ pi_E(s') and the target critics.
     a_next, logp_next = sample_ensemble_action(spec.actor_apply, state.actor, batch.next_obs, k_next)
-    q_next = member_q(apply_members(spec.critic_apply, state.target_critic, batch.next_obs, a_next))
-    u_next = uncertainty(q_next)  # [B]
-    v_next = q_next if cfg.target == "member" else ensemble_q(q_next)[None]
-    v_next = v_next - alpha * logp_next - hparams.beta * u_next
-    y = jax.lax.stop_gradient(batch.reward + hparams.gamma * not_done * v_next)  # [N or 1, B]
+    y, u_next = td_target(state, batch, a_next, logp_next, hparams)
 
     # Eq. 5: every member's twin heads regress on the target (summed over members, like Off2OnRL).
     def critic_loss_fn(critic):

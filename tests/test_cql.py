@@ -1,0 +1,106 @@
+"""CQL: the conservative term against numpy; vmapped agents equal single agents; the gap opens."""
+
+import jax
+import jax.numpy as jnp
+import npref
+import numpy as np
+import pytest
+from scipy.special import logsumexp
+
+from upq_jax import cql, pytree
+from upq_jax.networks import AgentSpec
+from upq_jax.types import Transition
+
+SPEC = AgentSpec(4, 2, (16, 16))
+
+
+def batch_of(key, b=32, spec=SPEC):
+    k = jax.random.split(key, 4)
+    return Transition(
+        obs=jax.random.normal(k[0], (b, spec.obs_dim)),
+        action=jnp.tanh(jax.random.normal(k[1], (b, spec.action_dim))),
+        reward=jax.random.normal(k[2], (b,)),
+        next_obs=jax.random.normal(k[3], (b, spec.obs_dim)),
+        terminated=jnp.zeros((b,), bool),
+        truncated=jnp.zeros((b,), bool),
+    )
+
+
+@pytest.mark.parametrize("temperature", [1.0, 0.5])
+def test_conservative_gap_matches_numpy(temperature):
+    critic = SPEC.init_critic(jax.random.key(0))
+    critic = jax.tree.map(lambda x: x + 0.2 * jax.random.normal(jax.random.key(1), x.shape), critic)
+    batch = batch_of(jax.random.key(2))
+    rng = np.random.default_rng(0)
+    K, B, A = 10, 32, SPEC.action_dim
+    rand_a = rng.uniform(-1, 1, (K, B, A))
+    curr_a, next_a = np.tanh(rng.normal(size=(K, B, A))), np.tanh(rng.normal(size=(K, B, A)))
+    curr_lp, next_lp = rng.normal(size=(K, B)), rng.normal(size=(K, B))
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    q_data = SPEC.critic_apply(critic, batch.obs, batch.action)
+    gap = cql.conservative_gap(SPEC, critic, batch.obs, batch.next_obs, q_data, f32(rand_a), f32(curr_a),
+                               f32(curr_lp), f32(next_a), f32(next_lp), jnp.float32(temperature))
+    # numpy: official CQL's cat_q per head, next actions scored at s'.
+    obs, nobs = np.asarray(batch.obs, np.float64), np.asarray(batch.next_obs, np.float64)
+    ref = []
+    qd = npref.twin_q(critic, obs, np.asarray(batch.action))
+    for h in range(2):
+        q_r = np.stack([npref.twin_q(critic, obs, rand_a[k])[h] for k in range(K)]) - np.log(0.5**A)
+        q_n = np.stack([npref.twin_q(critic, nobs, next_a[k])[h] for k in range(K)]) - next_lp
+        q_c = np.stack([npref.twin_q(critic, obs, curr_a[k])[h] for k in range(K)]) - curr_lp
+        cat = np.concatenate([q_r, q_n, q_c], 0)
+        ref.append((temperature * logsumexp(cat / temperature, axis=0)).mean() - qd[h].mean())
+    np.testing.assert_allclose(gap, ref, rtol=1e-5, atol=1e-5)
+
+
+def test_vmapped_agents_equal_single_agents():
+    cfg = cql.CQLConfig(SPEC, num_random=3, bc_steps=2)
+    hp = cql.CQLHParams.create(SPEC.action_dim)
+    keys = jax.random.split(jax.random.key(0), 3)
+    states = jax.vmap(cql.init, in_axes=(0, None))(keys, cfg)
+    batches = jax.vmap(batch_of)(jax.random.split(jax.random.key(1), 3))
+    step_keys = jax.random.split(jax.random.key(2), (4, 3))
+
+    def run(states, batches, step_keys, vmapped):
+        upd = jax.vmap(cql.update, in_axes=(0, 0, 0, None)) if vmapped else cql.update
+        for k in step_keys:  # 4 steps: crosses the BC -> Q switch at step 2
+            states, _ = jax.jit(upd)(states, batches, k, hp)
+        return states
+
+    together = run(states, batches, step_keys, True)
+    for i in range(3):
+        alone = run(pytree.index(states, i), pytree.index(batches, i), step_keys[:, i], False)
+        for a, b in zip(jax.tree.leaves(pytree.index(together, i)), jax.tree.leaves(alone), strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
+
+
+def test_lagrange_variant_moves_alpha_prime():
+    cfg = cql.CQLConfig(SPEC, num_random=2, with_lagrange=True)
+    st = cql.init(jax.random.key(0), cfg)
+    st2, m = jax.jit(cql.update)(st, batch_of(jax.random.key(1)), jax.random.key(2), cql.CQLHParams.create(2))
+    assert float(st2.log_alpha_prime) != 0.0 and np.isfinite(float(m["cql_penalty"]))
+
+
+def test_cql_gap_opens_on_good_policy_data():
+    """On data of one good deterministic policy, Q(s, a_data) ends above Q(s, a_random)."""
+    spec = AgentSpec(3, 1, (32, 32))
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(2048, 3)).astype(np.float32)
+    act = np.tanh(obs[:, :1]).astype(np.float32)  # the "expert" action
+    rew = (1.0 - (act[:, 0] - np.tanh(obs[:, 0])) ** 2).astype(np.float32)
+    data = Transition(jnp.asarray(obs), jnp.asarray(act), jnp.asarray(rew), jnp.asarray(np.roll(obs, 1, 0)),
+                      jnp.zeros(2048, bool), jnp.zeros(2048, bool))
+    cfg = cql.CQLConfig(spec, num_random=4, bc_steps=100)
+    hp = cql.CQLHParams.create(1, critic_lr=1e-3, actor_lr=1e-3)
+
+    def body(st, k):
+        kb, ku = jax.random.split(k)
+        idx = jax.random.randint(kb, (128,), 0, 2048)
+        return cql.update(st, jax.tree.map(lambda x: x[idx], data), ku, hp)
+
+    st, m = jax.jit(lambda s, ks: jax.lax.scan(body, s, ks))(cql.init(jax.random.key(0), cfg),
+                                                             jax.random.split(jax.random.key(1), 600))
+    q_data = np.asarray(m["q_data"][-50:]).mean()
+    q_rand = np.asarray(m["q_random"][-50:]).mean()
+    assert np.all(np.isfinite(np.asarray(m["critic_loss"])))
+    assert q_data - q_rand > 1.0, (q_data, q_rand)

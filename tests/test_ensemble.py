@@ -1,0 +1,111 @@
+"""Eq. 1-3 and the tanh-Gaussian against numpy references."""
+
+import jax
+import jax.numpy as jnp
+import npref
+import numpy as np
+import pytest
+
+from upq_jax import distributions as D
+from upq_jax import ensemble as E
+from upq_jax.networks import AgentSpec
+
+
+def test_mixture_moments_match_numpy():
+    rng = np.random.default_rng(0)
+    mu = rng.normal(size=(4, 7, 3))
+    log_std = rng.uniform(-2, 1, size=(4, 7, 3))
+    mu_e, std_e = E.ensemble_gaussian(jnp.asarray(mu, jnp.float32), jnp.asarray(log_std, jnp.float32))
+    ref_mu, ref_std = npref.mixture_moments(mu, np.exp(log_std))
+    np.testing.assert_allclose(mu_e, ref_mu, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(std_e, ref_std, rtol=1e-5, atol=1e-6)
+
+
+def test_mixture_std_is_clipped_like_off2onrl():
+    mu = jnp.zeros((2, 1, 1))
+    _, std = E.ensemble_gaussian(mu, jnp.full((2, 1, 1), 5.0))  # sigma e^5 > e^2
+    np.testing.assert_allclose(std, np.exp(2.0), rtol=1e-6)
+
+
+def test_sampled_actions_match_mixture_moments():
+    spec = AgentSpec(4, 2, (16,))
+    params = E.init_members(spec.init_actor, jax.random.key(0), 4)
+    obs = jnp.ones((1, 4))
+    mu_e, std_e = E.ensemble_policy(spec.actor_apply, params, obs)
+    n = 200_000
+    eps = jax.random.normal(jax.random.key(1), (n, 1, 2))
+    u = mu_e + std_e * eps
+    np.testing.assert_allclose(u.mean(0), mu_e, atol=4 * float(std_e.max()) / np.sqrt(n))
+    np.testing.assert_allclose(u.var(0), std_e**2, rtol=0.02)
+    # The squashed actions: their mean equals E[tanh(u)] by Gauss-Hermite quadrature.
+    actions, logp = D.tanh_gaussian_sample(jax.random.key(2), mu_e, std_e, (n,))
+    x, w = np.polynomial.hermite_e.hermegauss(80)
+    quad = (w[:, None] * np.tanh(np.asarray(mu_e[0]) + np.asarray(std_e[0]) * x[:, None])).sum(0) / w.sum()
+    np.testing.assert_allclose(actions.mean(0)[0], quad, atol=5e-3)
+    assert actions.shape == (n, 1, 2) and logp.shape == (n, 1)
+    assert np.all(np.abs(actions) <= 1.0)
+
+
+def test_tanh_gaussian_log_prob_is_change_of_variables():
+    mu, std = np.array([0.3, -1.2]), np.array([0.5, 1.5])
+    a = np.array([[0.1, -0.7], [-0.95, 0.99], [0.5, 0.0]])
+    got = D.tanh_gaussian_log_prob(jnp.asarray(a), jnp.asarray(mu), jnp.asarray(std))
+    # Numerical reference: differentiate the CDF P(tanh(u) <= a) = Phi((atanh a - mu) / std).
+    from scipy.stats import norm
+
+    h = 1e-6
+    cdf = lambda x: norm.cdf((np.arctanh(x) - mu) / std)
+    dens = (cdf(a + h) - cdf(a - h)) / (2 * h)
+    np.testing.assert_allclose(got, np.log(dens).sum(-1), rtol=1e-4)
+    np.testing.assert_allclose(got, npref.tanh_gaussian_logp(np.arctanh(a), mu, std), rtol=1e-4)
+
+
+def test_tanh_gaussian_density_integrates_to_one():
+    grid = np.linspace(-1 + 1e-7, 1 - 1e-7, 400_001)
+    logp = D.tanh_gaussian_log_prob(jnp.asarray(grid[:, None]), jnp.array([0.4]), jnp.array([0.8]))
+    assert abs(np.trapezoid(np.exp(np.asarray(logp, np.float64)), grid) - 1.0) < 1e-3
+
+
+def test_sample_log_prob_consistent_with_density():
+    mu, std = jnp.array([0.2, -0.4, 0.5]), jnp.array([0.3, 0.7, 0.5])  # away from float32 saturation
+    a, logp = D.tanh_gaussian_sample(jax.random.key(3), mu, std, (1000,))
+    np.testing.assert_allclose(logp, D.tanh_gaussian_log_prob(a, mu, std), rtol=2e-3, atol=2e-3)
+
+
+def test_ensemble_q_and_uncertainty():
+    q = np.random.default_rng(1).normal(size=(4, 2, 9))
+    mq = E.member_q(jnp.asarray(q))
+    np.testing.assert_allclose(mq, q.min(1), rtol=1e-6)
+    np.testing.assert_allclose(E.ensemble_q(mq), q.min(1).mean(0), rtol=1e-5)
+    np.testing.assert_allclose(E.uncertainty(mq), q.min(1).std(0), rtol=1e-5)  # population std
+    assert float(E.uncertainty(jnp.ones((4, 3))).max()) == 0.0
+
+
+def test_vmapped_member_apply_equals_separate_applies():
+    spec = AgentSpec(5, 3, (16, 16))
+    critic = E.init_members(spec.init_critic, jax.random.key(0), 4)
+    actor = E.init_members(spec.init_actor, jax.random.key(1), 4)
+    obs = jax.random.normal(jax.random.key(2), (8, 5))
+    act = jnp.tanh(jax.random.normal(jax.random.key(3), (8, 3)))
+    q = E.apply_members(spec.critic_apply, critic, obs, act)
+    mu, log_std = E.apply_members(spec.actor_apply, actor, obs)
+    assert q.shape == (4, 2, 8) and mu.shape == (4, 8, 3)
+    for i in range(4):
+        ci = jax.tree.map(lambda x: x[i], critic)
+        ai = jax.tree.map(lambda x: x[i], actor)
+        np.testing.assert_allclose(q[i], spec.critic_apply(ci, obs, act), rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(mu[i], spec.actor_apply(ai, obs)[0], rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(q[i], npref.twin_q(npref.member(critic, i), obs, act), rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(log_std[i], npref.actor(npref.member(actor, i), obs)[1], rtol=1e-5, atol=1e-6)
+
+
+def test_members_are_initialised_independently():
+    spec = AgentSpec(5, 3, (16,))
+    critic = E.init_members(spec.init_critic, jax.random.key(0), 3)
+    k = critic["VmapMLP_0"]["Dense_0"]["kernel"]
+    assert not np.allclose(k[0], k[1]) and not np.allclose(k[0, 0], k[0, 1])  # members and twins
+
+
+def test_num_members_rejects_mixed_leading_axes():
+    with pytest.raises(ValueError, match="leading member axis"):
+        E.num_members({"a": jnp.zeros((4, 2)), "b": jnp.zeros((3, 2))})

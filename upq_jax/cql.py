@@ -1,0 +1,246 @@
+"""CQL(H) for one agent (offline pretraining); N agents are ``jax.vmap(update)`` over states.
+
+SAC with twin Q and automatic temperature, plus the conservative term of the official CQL
+code: an importance-sampled logsumexp over `num_random` uniform actions, `num_random` actions
+from pi(.|s) and `num_random` from pi(.|s') minus Q at the dataset actions, weighted by
+`min_q_weight` (optionally the Lagrange version with a threshold). By default the
+next-state actions are evaluated at s' (`next_actions_at="next_obs"`); "obs" reproduces the
+official code, which evaluates them at s. The policy is behaviour-cloned for the first
+`bc_steps` updates (official `policy_eval_start`), and the backup is deterministic (no
+entropy term in the target) unless `deterministic_backup=False`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from upq_jax.distributions import tanh_gaussian_log_prob, tanh_gaussian_sample
+from upq_jax.networks import AgentSpec
+from upq_jax.optim import adam_init, adam_step, soft_update
+from upq_jax.types import Transition
+from upq_jax.upq import check_batch, check_scalar_hparams
+
+
+@dataclasses.dataclass(frozen=True)
+class CQLConfig:
+    """Static CQL settings."""
+
+    spec: AgentSpec
+    num_random: int = 10
+    with_lagrange: bool = False
+    deterministic_backup: bool = True
+    next_actions_at: Literal["next_obs", "obs"] = "next_obs"
+    bc_steps: int = 40_000
+
+    def __post_init__(self):
+        if self.next_actions_at not in ("next_obs", "obs"):
+            raise ValueError(f"next_actions_at must be 'next_obs' or 'obs', got {self.next_actions_at!r}")
+        if self.num_random < 1:
+            raise ValueError(f"num_random must be >= 1, got {self.num_random}")
+
+
+@struct.dataclass
+class CQLHParams:
+    """Traced CQL hyperparameters (official defaults)."""
+
+    gamma: jax.Array
+    tau: jax.Array
+    actor_lr: jax.Array
+    critic_lr: jax.Array
+    alpha_lr: jax.Array
+    alpha_prime_lr: jax.Array
+    target_entropy: jax.Array
+    min_q_weight: jax.Array
+    lagrange_threshold: jax.Array
+    temperature: jax.Array
+
+    @classmethod
+    def create(
+        cls,
+        action_dim: int,
+        gamma: float = 0.99,
+        tau: float = 5e-3,
+        actor_lr: float = 1e-4,
+        critic_lr: float = 3e-4,
+        alpha_lr: float = 1e-4,
+        alpha_prime_lr: float = 3e-4,
+        target_entropy: float | None = None,
+        min_q_weight: float = 5.0,
+        lagrange_threshold: float = 10.0,
+        temperature: float = 1.0,
+    ) -> CQLHParams:
+        te = -float(action_dim) if target_entropy is None else target_entropy
+        vals = (gamma, tau, actor_lr, critic_lr, alpha_lr, alpha_prime_lr, te, min_q_weight,
+                lagrange_threshold, temperature)
+        return cls(*(jnp.asarray(v, jnp.float32) for v in vals))
+
+
+@struct.dataclass
+class CQLState:
+    """One CQL agent (stack on a leading axis N for an ensemble)."""
+
+    actor: dict
+    critic: dict
+    target_critic: dict
+    log_alpha: jax.Array
+    log_alpha_prime: jax.Array
+    actor_opt: optax.OptState
+    critic_opt: optax.OptState
+    alpha_opt: optax.OptState
+    alpha_prime_opt: optax.OptState
+    step: jax.Array
+    config: CQLConfig = struct.field(pytree_node=False)
+
+
+def init(key: jax.Array, config: CQLConfig) -> CQLState:
+    """A fresh agent: target critic = critic, log alpha = log alpha' = 0."""
+    k_actor, k_critic = jax.random.split(key)
+    actor = config.spec.init_actor(k_actor)
+    critic = config.spec.init_critic(k_critic)
+    zero = jnp.zeros((), jnp.float32)
+    return CQLState(
+        actor=actor,
+        critic=critic,
+        target_critic=jax.tree.map(jnp.array, critic),
+        log_alpha=zero,
+        log_alpha_prime=zero,
+        actor_opt=adam_init(actor),
+        critic_opt=adam_init(critic),
+        alpha_opt=adam_init(zero),
+        alpha_prime_opt=adam_init(zero),
+        step=jnp.zeros((), jnp.int32),
+        config=config,
+    )
+
+
+def _q_many(spec: AgentSpec, critic, obs: jax.Array, actions: jax.Array) -> jax.Array:
+    """Twin Q of K actions per state: obs [B, O], actions [K, B, A] -> [2, K, B]."""
+    return spec.critic_apply(critic, jnp.broadcast_to(obs, actions.shape[:-1] + obs.shape[-1:]), actions)
+
+
+def conservative_gap(
+    spec: AgentSpec,
+    critic,
+    obs: jax.Array,
+    q_eval_obs_next: jax.Array,
+    q_data: jax.Array,
+    random_actions: jax.Array,
+    curr_actions: jax.Array,
+    curr_log_probs: jax.Array,
+    next_actions: jax.Array,
+    next_log_probs: jax.Array,
+    temperature: jax.Array,
+) -> jax.Array:
+    """CQL(H) gap per twin head ``[2]``: mean_B temp * logsumexp_k(q_k / temp) - mean_B Q(s, a_data).
+
+    random_actions / curr_actions / next_actions ``[K, B, A]`` (uniform, pi(.|s), pi(.|s')),
+    their log-densities ``[K, B]`` (the uniform one is log 0.5^A); next actions are scored at
+    `q_eval_obs_next` (s' by default). q_data ``[2, B]``.
+    """
+    log_uniform = spec.action_dim * jnp.log(0.5)
+    cat = jnp.concatenate(
+        [
+            _q_many(spec, critic, obs, random_actions) - log_uniform,
+            _q_many(spec, critic, q_eval_obs_next, next_actions) - next_log_probs[None],
+            _q_many(spec, critic, obs, curr_actions) - curr_log_probs[None],
+        ],
+        axis=1,
+    )  # [2, 3K, B]
+    lse = temperature * jax.nn.logsumexp(cat / temperature, axis=1)  # [2, B]
+    return jnp.mean(lse, axis=-1) - jnp.mean(q_data, axis=-1)
+
+
+def update(
+    state: CQLState, batch: Transition, key: jax.Array, hparams: CQLHParams
+) -> tuple[CQLState, dict[str, jax.Array]]:
+    """One CQL step for one agent on a dataset batch ``[B, ...]``."""
+    cfg, spec = state.config, state.config.spec
+    b = check_batch(batch, spec)
+    check_scalar_hparams(hparams)
+    k_pi, k_next, k_rand, k_curr, k_nrep = jax.random.split(key, 5)
+    alpha = jnp.exp(state.log_alpha)
+    alpha_prime = jnp.clip(jnp.exp(state.log_alpha_prime), 0.0, 1e6)
+    not_done = 1.0 - batch.terminated.astype(jnp.float32)
+
+    mu, log_std = spec.actor_apply(state.actor, batch.obs)
+    mu_n, log_std_n = spec.actor_apply(state.actor, batch.next_obs)
+    std, std_n = jnp.exp(log_std), jnp.exp(log_std_n)
+    a_next, logp_next = tanh_gaussian_sample(k_next, mu_n, std_n)
+    q_targ = jnp.min(spec.critic_apply(state.target_critic, batch.next_obs, a_next), axis=0)
+    if not cfg.deterministic_backup:
+        q_targ = q_targ - alpha * logp_next
+    y = jax.lax.stop_gradient(batch.reward + hparams.gamma * not_done * q_targ)
+
+    k = cfg.num_random
+    rand_a = jax.random.uniform(k_rand, (k, b, spec.action_dim), minval=-1.0, maxval=1.0)
+    curr_a, curr_logp = jax.lax.stop_gradient(tanh_gaussian_sample(k_curr, mu, std, (k,)))
+    nrep_a, nrep_logp = jax.lax.stop_gradient(tanh_gaussian_sample(k_nrep, mu_n, std_n, (k,)))
+    next_eval_obs = batch.next_obs if cfg.next_actions_at == "next_obs" else batch.obs
+
+    def critic_loss_fn(critic):
+        q = spec.critic_apply(critic, batch.obs, batch.action)  # [2, B]
+        td = jnp.sum(jnp.mean((q - y) ** 2, axis=-1))
+        gap = conservative_gap(spec, critic, batch.obs, next_eval_obs, q, rand_a, curr_a,
+                               curr_logp, nrep_a, nrep_logp, hparams.temperature)
+        penalty = hparams.min_q_weight * gap  # [2]
+        if cfg.with_lagrange:
+            penalty = alpha_prime * (penalty - hparams.lagrange_threshold)
+        return td + jnp.sum(penalty), (td, penalty, gap, q)
+
+    def actor_loss_fn(actor):
+        mu_a, log_std_a = spec.actor_apply(actor, batch.obs)
+        a, logp = tanh_gaussian_sample(k_pi, mu_a, jnp.exp(log_std_a))
+        q_pi = jnp.min(spec.critic_apply(state.critic, batch.obs, a), axis=0)
+        bc_logp = tanh_gaussian_log_prob(batch.action, mu_a, jnp.exp(log_std_a))
+        in_bc = state.step < cfg.bc_steps
+        loss = jnp.mean(alpha * logp - jnp.where(in_bc, bc_logp, q_pi))
+        return loss, logp
+
+    (_, (td, penalty, gap, q_data)), critic_grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(state.critic)
+    (actor_loss, logp), actor_grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(state.actor)
+    logp = jax.lax.stop_gradient(logp)
+    alpha_grad = jax.grad(lambda la: -jnp.mean(la * (logp + hparams.target_entropy)))(state.log_alpha)
+
+    critic, critic_opt = adam_step(state.critic, critic_grads, state.critic_opt, hparams.critic_lr)
+    actor, actor_opt = adam_step(state.actor, actor_grads, state.actor_opt, hparams.actor_lr)
+    log_alpha, alpha_opt = adam_step(state.log_alpha, alpha_grad, state.alpha_opt, hparams.alpha_lr)
+    log_alpha_prime, alpha_prime_opt = state.log_alpha_prime, state.alpha_prime_opt
+    if cfg.with_lagrange:
+        gap_c = jax.lax.stop_gradient(hparams.min_q_weight * gap - hparams.lagrange_threshold)
+        ap_grad = jax.grad(
+            lambda lap: -0.5 * jnp.sum(jnp.clip(jnp.exp(lap), 0.0, 1e6) * gap_c)
+        )(state.log_alpha_prime)
+        log_alpha_prime, alpha_prime_opt = adam_step(
+            state.log_alpha_prime, ap_grad, state.alpha_prime_opt, hparams.alpha_prime_lr
+        )
+
+    new_state = state.replace(
+        actor=actor,
+        critic=critic,
+        target_critic=soft_update(state.target_critic, critic, hparams.tau),
+        log_alpha=log_alpha,
+        log_alpha_prime=log_alpha_prime,
+        actor_opt=actor_opt,
+        critic_opt=critic_opt,
+        alpha_opt=alpha_opt,
+        alpha_prime_opt=alpha_prime_opt,
+        step=state.step + 1,
+    )
+    metrics = {
+        "critic_loss": td / 2.0,
+        "cql_penalty": jnp.sum(penalty),
+        "cql_gap": jnp.mean(gap),
+        "actor_loss": actor_loss,
+        "alpha": alpha,
+        "alpha_prime": alpha_prime,
+        "q_data": jnp.mean(q_data),
+        "q_random": jnp.mean(_q_many(spec, state.critic, batch.obs, rand_a)),
+        "entropy": -jnp.mean(logp),
+    }
+    return new_state, metrics

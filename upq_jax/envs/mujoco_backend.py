@@ -1,0 +1,181 @@
+"""Exact backend: C MuJoCo (`mujoco.batch.Batch`, threaded) stepped from JAX by `jax.pure_callback`.
+
+The physics pytree carries each environment's full ``mjSTATE_INTEGRATION`` row (time, qpos,
+qvel, qacc_warmstart, ctrl, ...) in float64, stored as its raw bits (uint32 pairs) so that JAX
+without x64 transports it untouched: trajectories are bit-for-bit gymnasium's. Rewards and
+terminations are evaluated on the host in float64 with gymnasium's formulas (`EnvSpec`).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import threading
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from flax import struct
+from mujoco import batch as mj_batch
+
+from upq_jax.envs.spec import SPECS, load_model
+
+_INTEGRATION = mujoco.mjtState.mjSTATE_INTEGRATION
+
+
+@struct.dataclass
+class MujocoPhysics:
+    """rows [B, nstate, 2] uint32 (float64 bits, little-endian) · qpos [B, nq] · qvel [B, nv] f32."""
+
+    rows: jax.Array
+    qpos: jax.Array
+    qvel: jax.Array
+
+
+def f32_to_f64_bits(x: jax.Array) -> jax.Array:
+    """Exact float32 -> float64 conversion done with integer ops: [...] -> uint32 [..., 2] (lo, hi)."""
+    b = jax.lax.bitcast_convert_type(jnp.asarray(x, jnp.float32), jnp.uint32)
+    sign = b & jnp.uint32(0x80000000)
+    exp = (b >> 23) & jnp.uint32(0xFF)
+    mant = b & jnp.uint32(0x7FFFFF)
+    # subnormals: normalise the mantissa (p = index of its top bit, 0..22)
+    p = jnp.uint32(31) - jax.lax.clz(jnp.maximum(mant, jnp.uint32(1)))
+    sub = (exp == 0) & (mant != 0)
+    frac = jnp.where(sub, (mant << (jnp.uint32(23) - p)) & jnp.uint32(0x7FFFFF), mant)
+    exp64 = jnp.where(
+        exp == 0xFF,
+        jnp.uint32(0x7FF),
+        jnp.where(sub, p + jnp.uint32(1023 - 149), exp + jnp.uint32(1023 - 127)),
+    )
+    exp64 = jnp.where((exp == 0) & (mant == 0), jnp.uint32(0), exp64)
+    hi = sign | (exp64 << 20) | (frac >> 3)
+    lo = (frac & jnp.uint32(7)) << 29
+    return jnp.stack([lo, hi], axis=-1)
+
+
+def _f64_bits(x, shape) -> jax.Array:
+    """Host float64 numpy arrays keep their exact bits; anything else goes through float32."""
+    if isinstance(x, np.ndarray) and x.dtype == np.float64:
+        x = np.ascontiguousarray(np.broadcast_to(x, shape))
+        return jnp.asarray(x.view(np.uint32).reshape(shape + (2,)))
+    return f32_to_f64_bits(jnp.broadcast_to(jnp.asarray(x, jnp.float32), shape))
+
+
+def rows_to_f64(rows) -> np.ndarray:
+    """Host helper: rows uint32 [..., n, 2] -> float64 [..., n]."""
+    rows = np.ascontiguousarray(np.asarray(rows, np.uint32))
+    return rows.view(np.float64).reshape(rows.shape[:-1])
+
+
+class MujocoBackend:
+    """Batched C MuJoCo behind a pure callback; `nthread` None picks min(cpus, ceil(B / 8))."""
+
+    name = "mujoco"
+
+    def __init__(self, env_name: str, nthread: int | None = None):
+        self.spec = SPECS[env_name]
+        self.model = load_model(env_name)
+        m = self.model
+        self.nq, self.nv, self.nu = m.nq, m.nv, m.nu
+        self.dt = m.opt.timestep * self.spec.frame_skip
+        self.nthread = nthread
+        self.nstate = mujoco.mj_stateSize(m, _INTEGRATION)
+        row = np.empty(self.nstate)
+        mujoco.mj_getState(m, mujoco.MjData(m), row, _INTEGRATION)
+        self._row0 = row.view(np.uint32).reshape(self.nstate, 2)
+        # state layout is in mjtState bit order: a component starts after all lower bits
+        off = lambda bit: mujoco.mj_stateSize(m, int(bit) - 1)  # noqa: E731
+        self._qpos_off = off(mujoco.mjtState.mjSTATE_QPOS)
+        self._qvel_off = off(mujoco.mjtState.mjSTATE_QVEL)
+        self.qpos0 = jnp.asarray(m.qpos0, jnp.float32)
+        self._batches: dict[int, tuple[mj_batch.Batch, threading.Lock]] = {}
+        self._lock = threading.Lock()
+
+    # ---- JAX side -------------------------------------------------------------------------
+    def init(self, qpos, qvel) -> MujocoPhysics:
+        """qpos [B, nq], qvel [B, nv] (host float64 kept exact) -> physics at gymnasium's reset."""
+        b = np.shape(qpos)[0]
+        rows = jnp.broadcast_to(jnp.asarray(self._row0), (b, self.nstate, 2))
+        rows = rows.at[:, self._qpos_off : self._qpos_off + self.nq].set(
+            _f64_bits(qpos, (b, self.nq))
+        )
+        rows = rows.at[:, self._qvel_off : self._qvel_off + self.nv].set(
+            _f64_bits(qvel, (b, self.nv))
+        )
+        return MujocoPhysics(
+            rows=rows,
+            qpos=jnp.asarray(qpos, jnp.float32),
+            qvel=jnp.asarray(qvel, jnp.float32),
+        )
+
+    def reset_where(self, done, physics: MujocoPhysics, qpos, qvel) -> MujocoPhysics:
+        """Envs with done [B] restart from qpos [B, nq], qvel [B, nv] (zero warm start)."""
+        fresh = self.init(qpos, qvel)
+        return jax.tree.map(
+            lambda new, old: jnp.where(done.reshape(done.shape + (1,) * (old.ndim - 1)), new, old),
+            fresh,
+            physics,
+        )
+
+    def step(self, physics: MujocoPhysics, action):
+        """action [B, A] -> (physics, qpos [B, nq], qvel [B, nv], reward [B], terminated [B])."""
+        b = action.shape[0]
+        out_shapes = (
+            jax.ShapeDtypeStruct(physics.rows.shape, jnp.uint32),
+            jax.ShapeDtypeStruct((b, self.nq), jnp.float32),
+            jax.ShapeDtypeStruct((b, self.nv), jnp.float32),
+            jax.ShapeDtypeStruct((b,), jnp.float32),
+            jax.ShapeDtypeStruct((b,), jnp.bool_),
+        )
+        rows, qpos, qvel, reward, terminated = jax.pure_callback(
+            self._host_step, out_shapes, physics.rows, action, vmap_method="broadcast_all"
+        )
+        return MujocoPhysics(rows, qpos, qvel), qpos, qvel, reward, terminated
+
+    def qpos_qvel(self, physics: MujocoPhysics):
+        return physics.qpos, physics.qvel
+
+    def qpos_qvel_f64(self, physics: MujocoPhysics) -> tuple[np.ndarray, np.ndarray]:
+        """Host helper: the exact float64 qpos [..., nq], qvel [..., nv]."""
+        rows = rows_to_f64(physics.rows)
+        return (
+            rows[..., self._qpos_off : self._qpos_off + self.nq],
+            rows[..., self._qvel_off : self._qvel_off + self.nv],
+        )
+
+    # ---- host side ------------------------------------------------------------------------
+    def _batch(self, n: int) -> tuple[mj_batch.Batch, threading.Lock]:
+        with self._lock:
+            if n not in self._batches:
+                nthread = self.nthread or min(os.cpu_count() or 1, math.ceil(n / 8))
+                self._batches[n] = (
+                    mj_batch.Batch(self.model, nsim=n, nthread=min(nthread, n)),
+                    threading.Lock(),
+                )
+            return self._batches[n]
+
+    def _host_step(self, rows, action):
+        lead = np.shape(action)[:-1]
+        n = math.prod(lead)
+        rows = rows_to_f64(np.reshape(rows, (n, self.nstate, 2)))
+        action = np.asarray(action, np.float32).reshape(n, self.nu)
+        qs, vs = slice(self._qpos_off, self._qpos_off + self.nq), slice(
+            self._qvel_off, self._qvel_off + self.nv
+        )
+        batch, lock = self._batch(n)
+        with lock:
+            batch.state[:] = rows
+            batch.ctrl[:] = action
+            batch.step(nstep=self.spec.frame_skip)
+            new = batch.state.copy()
+        qpos, qvel = new[:, qs], new[:, vs]
+        reward = self.spec.reward(rows[:, qs][:, 0], qpos[:, 0], action, self.dt, np)
+        terminated = self.spec.terminated(qpos, qvel, np)
+        return (
+            new.view(np.uint32).reshape(lead + (self.nstate, 2)),
+            qpos.astype(np.float32).reshape(lead + (self.nq,)),
+            qvel.astype(np.float32).reshape(lead + (self.nv,)),
+            reward.astype(np.float32).reshape(lead),
+            terminated.reshape(lead),
+        )
