@@ -38,7 +38,7 @@ def rows(n=8, dims=(3, 2), reward=None, next_obs=True, infos=False):
     out = {
         "observations": obs,
         "actions": np.tile(np.linspace(-1, 1, dims[1], dtype=np.float32), (n, 1)),
-        "rewards": np.arange(n, dtype=np.float32) if reward is None else np.full(n, reward, np.float32),
+        "rewards": np.arange(n, dtype=np.float32) if reward is None else np.full(n, reward),
         "terminals": np.resize(TERMINALS, n),
         "timeouts": np.resize(TIMEOUTS, n),
     }
@@ -65,7 +65,9 @@ def write_raw(path, arrays, metadata=None):
 
 def test_round_trip(tmp_path):
     arrays = rows(infos=True)
-    path = write_d4rl(tmp_path / "sub" / "x.hdf5", arrays, {"algorithm": "SAC", "policy": {"seed": 3}})
+    path = write_d4rl(
+        tmp_path / "sub" / "x.hdf5", arrays, {"algorithm": "SAC", "policy": {"seed": 3}}
+    )
     got, meta = read_d4rl(path)
     assert sorted(got) == sorted(
         [k for k in arrays if k != "infos"] + ["infos/qpos", "infos/qvel", "infos/action_log_probs"]
@@ -131,8 +133,11 @@ def _nan(a):
     [
         ({k: v for k, v in rows().items() if k != "rewards"}, None, "missing key 'rewards'"),
         (_corrupt(rows(), "observations", _nan), None, "NaN in observations at row 5"),
-        (_corrupt(rows(), "rewards", lambda a: a[:-1]), None,
-         "length mismatch: observations has 8 rows but rewards has 7"),
+        (
+            _corrupt(rows(), "rewards", lambda a: a[:-1]),
+            None,
+            "length mismatch: observations has 8 rows but rewards has 7",
+        ),
         (rows(), (17, 2), "obs dim 3 but env expects 17"),
         (rows(), (3, 6), "action dim 2 but env expects 6"),
         (_corrupt(rows(), "terminals", lambda a: a * 2.0), None, "terminals has values other"),
@@ -203,7 +208,8 @@ def test_crash_while_writing_leaves_nothing(tmp_path, monkeypatch):
 
 def test_sample_shapes_and_uniformity():
     m = 8
-    ds = Dataset.from_numpy(to_transitions(rows(n=m, next_obs=True) | {"timeouts": np.zeros(m, bool)}, "s"))
+    raw = rows(n=m) | {"timeouts": np.zeros(m, bool)}
+    ds = Dataset.from_numpy(to_transitions(raw, "s"))
     assert ds.size == m
     batch = jax.jit(sample, static_argnums=2)(ds, jax.random.key(0), 8192)
     assert batch.obs.shape == (8192, 3) and batch.action.shape == (8192, 2)
@@ -222,7 +228,7 @@ def test_sample_shapes_and_uniformity():
 
 def _episode(t, obs_dim, terminated, offset=0.0):
     return types.SimpleNamespace(
-        observations=offset + np.arange((t + 1) * obs_dim, dtype=np.float64).reshape(t + 1, obs_dim),
+        observations=offset + np.arange((t + 1) * obs_dim, dtype=float).reshape(t + 1, obs_dim),
         actions=np.zeros((t, 3), np.float32),
         rewards=np.ones(t),
         terminations=np.array([False] * (t - 1) + [terminated]),
@@ -309,7 +315,8 @@ def test_default_paths(home, monkeypatch, tmp_path):
     monkeypatch.setenv("D4RL_DATASET_DIR", os.fspath(tmp_path / "d"))
     monkeypatch.setenv("UPQ_JAX_DATA_DIR", os.fspath(tmp_path / "c"))
     monkeypatch.setenv("MINARI_DATASETS_PATH", os.fspath(tmp_path / "m"))
-    assert default_paths() == {"d4rl": tmp_path / "d", "minari": tmp_path / "m", "cache": tmp_path / "c"}
+    expected = {"d4rl": tmp_path / "d", "minari": tmp_path / "m", "cache": tmp_path / "c"}
+    assert default_paths() == expected
 
 
 def test_resolution_order(home, monkeypatch, tmp_path):
@@ -321,7 +328,7 @@ def test_resolution_order(home, monkeypatch, tmp_path):
     def resolve(**kw):
         logs.clear()
         ds, info = resolve_dataset("hopper-medium", log=logs.append, dims=HOPPER, **kw)
-        assert len(logs) == 1 and info.source in logs[0] and info.path in logs[0]
+        assert f"{info.source} {info.path} (" in logs[-1]
         return float(ds.transitions.reward[0]), info
 
     with pytest.raises(DatasetError, match="no dataset found"):
@@ -345,10 +352,10 @@ def test_resolution_order(home, monkeypatch, tmp_path):
     # A Minari copy wins over the cache, but only when minari is installed.
     minari_root = home / ".minari/datasets"
     (minari_root / "mujoco/hopper/medium-v0").mkdir(parents=True)
-    assert resolve()[1].source == "generated"
+    assert resolve()[1].source == "generated" and "pip install upq_jax[minari]" in logs[0]
     fake_minari(monkeypatch, minari_root)
     value, info = resolve()
-    assert (value, info.source) == (1.0, "minari") and "v5" in logs[0]
+    assert (value, info.source) == (1.0, "minari") and "v5" in logs[-1]
 
     d4rl_dir = tmp_path / "d4rl"
     write_raw((d4rl_dir.mkdir() or d4rl_dir) / name, rows(dims=HOPPER, reward=2.0))
@@ -365,14 +372,17 @@ def test_resolution_order(home, monkeypatch, tmp_path):
 
 
 def test_resolution_errors(home, tmp_path):
-    with pytest.raises(ValueError):
+    with pytest.raises(ValueError, match="unknown task"):
         resolve_dataset("hopper-nonsense", log=lambda s: None, dims=HOPPER)
+    with pytest.raises(ValueError, match="names no dataset kind"):
+        resolve_dataset("hopper", log=lambda s: None, dims=HOPPER)
     with pytest.raises(DatasetError, match="wrote no file"):
-        resolve_dataset("hopper-medium", generate_fn=lambda t, p: None, log=lambda s: None,
-                        dims=HOPPER)
+        resolve_dataset(
+            "hopper-medium", generate_fn=lambda t, p: None, log=lambda s: None, dims=HOPPER
+        )
     bad = write_raw(tmp_path / "bad.hdf5", rows())
     with pytest.raises(DatasetError, match="obs dim 3 but env expects 11"):
-        resolve_dataset("hopper-medium", dataset_path=bad, log=lambda s: None, dims=HOPPER)
+        resolve_dataset("hopper-medium", dataset_path=bad, log=lambda s: None)  # env's dims
     (home / ".minari/datasets/mujoco/hopper/medium-v0").mkdir(parents=True)
     logs = []
     with pytest.raises(DatasetError, match="no dataset found"):

@@ -56,7 +56,8 @@ def check_arrays(
     n = len(out["observations"])
     for key, a in out.items():
         if len(a) != n:
-            raise _error(source, f"length mismatch: observations has {n} rows but {key} has {len(a)}")
+            problem = f"length mismatch: observations has {n} rows but {key} has {len(a)}"
+            raise _error(source, problem)
     if n == 0:
         raise _error(source, "no transitions")
     for key in ("observations", "actions", "next_observations"):
@@ -192,7 +193,7 @@ def _flatten(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 def write_d4rl(
     path: str | os.PathLike, arrays: dict[str, Any], metadata: dict[str, Any] | None = None
 ) -> Path:
-    """Write raw rows (keys as in the module docstring; nested dicts or "infos/qpos" keys) atomically.
+    """Atomically write raw rows (keys as in the module docstring; nested dicts or "a/b" keys).
 
     The rows are checked first; the file is written beside `path` under a temporary name,
     fsynced and renamed into place, with metadata/complete=True written last. Returns `path`.

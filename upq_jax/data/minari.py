@@ -64,8 +64,15 @@ def episodes_to_rows(episodes: Any, source: str) -> dict[str, np.ndarray]:
     """Minari episodes (observations [T+1, O]; actions, rewards, terminations, truncations [T])
     -> raw D4RL rows [sum T] with next_observations."""
     parts: dict[str, list[np.ndarray]] = {
-        k: [] for k in ("observations", "next_observations", "actions", "rewards", "terminals",
-                        "timeouts")
+        k: []
+        for k in (
+            "observations",
+            "next_observations",
+            "actions",
+            "rewards",
+            "terminals",
+            "timeouts",
+        )
     }
     for i, ep in enumerate(episodes):
         if isinstance(ep.observations, dict):
@@ -99,7 +106,8 @@ def read_minari(
     """
     ids = minari_ids(env_name, kind)
     if not ids:
-        raise DatasetError(f"{env_name}-{kind}: Minari has no such dataset (only {list(MINARI_NAMES)})")
+        kinds = ", ".join(MINARI_NAMES)
+        raise DatasetError(f"{env_name}-{kind}: Minari has no such dataset (only {kinds})")
     try:
         minari = importlib.import_module("minari")
     except ImportError:

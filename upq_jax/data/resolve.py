@@ -71,7 +71,7 @@ def _summarise(
     note = f" [{minari.V5_NOTE}]" if source == "minari" else ""
     log(
         f"dataset {task}: {source} {info.path} ({info.n_transitions:,} transitions, {dropped:,}"
-        f" time-out rows dropped, {info.n_episodes:,} episodes, return {info.return_mean:.1f}"
+        f" time-out/end rows dropped, {info.n_episodes:,} episodes, return {info.return_mean:.1f}"
         f" ± {info.return_std:.1f}{score}){note}"
     )
     return Dataset.from_numpy(transitions), info
@@ -98,6 +98,8 @@ def resolve_dataset(
     from upq_jax.envs import parse_task
 
     env_name, kind = parse_task(task)
+    if kind is None:
+        raise ValueError(f"task {task!r} names no dataset kind, e.g. '{env_name}-medium'")
     dims = dims or _env_dims(env_name)
     defaults = default_paths()
     name = d4rl_filename(env_name, kind)

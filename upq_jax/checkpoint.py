@@ -1,0 +1,143 @@
+"""Resumable checkpoints (orbax) and small atomic files: the only disk I/O of the training floors.
+
+orbax writes each step into a temporary folder and renames it when complete, so a crash
+never leaves a checkpoint that restores as valid. Typed PRNG keys are stored as their raw
+uint32 data and re-wrapped on restore.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import orbax.checkpoint as ocp
+
+
+def _is_key(x) -> bool:
+    return isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
+
+
+def _to_raw(tree):
+    return jax.tree.map(lambda x: jax.random.key_data(x) if _is_key(x) else x, tree)
+
+
+def _from_raw(raw, like):
+    return jax.tree.map(lambda r, x: jax.random.wrap_key_data(r) if _is_key(x) else r, raw, like)
+
+
+class Checkpointer:
+    """Keeps the latest `max_to_keep` checkpoints of a pytree plus a JSON dict per step."""
+
+    def __init__(self, directory: str | os.PathLike, max_to_keep: int = 2):
+        self.directory = Path(directory).absolute()
+        self._manager = ocp.CheckpointManager(
+            self.directory,
+            options=ocp.CheckpointManagerOptions(
+                max_to_keep=max_to_keep, create=True, enable_async_checkpointing=False
+            ),
+        )
+
+    def latest_step(self) -> int | None:
+        return self._manager.latest_step()
+
+    def path(self, step: int) -> Path:
+        return self.directory / str(step)
+
+    def save(self, step: int, state, extra: dict[str, Any] | None = None) -> Path:
+        self._manager.save(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardSave(_to_raw(state)),
+                extra=ocp.args.JsonSave(extra or {}),
+            ),
+            force=True,
+        )
+        self._manager.wait_until_finished()
+        return self.path(step)
+
+    def restore(self, step: int, like) -> tuple[Any, dict[str, Any]]:
+        """Restore step `step` into the structure (and dtypes/shapes) of `like`."""
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _to_raw(like))
+        out = self._manager.restore(
+            step,
+            args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(abstract), extra=ocp.args.JsonRestore()
+            ),
+        )
+        return _from_raw(out["state"], like), dict(out["extra"] or {})
+
+    def close(self) -> None:
+        self._manager.close()
+
+
+def write_atomic(path: str | os.PathLike, data: bytes | str) -> Path:
+    """Write `data` to `path` through a temporary file in the same folder and a rename."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    payload = data.encode() if isinstance(data, str) else data
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(payload)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def _jsonable(x):
+    if isinstance(x, (np.ndarray, jax.Array)):
+        return np.asarray(x).tolist()
+    if isinstance(x, (np.floating, np.integer)):
+        return x.item()
+    if isinstance(x, Path):
+        return str(x)
+    raise TypeError(f"not JSON serialisable: {type(x).__name__}")
+
+
+def write_json(path: str | os.PathLike, obj) -> Path:
+    return write_atomic(path, json.dumps(obj, indent=2, default=_jsonable) + "\n")
+
+
+def write_jsonl(path: str | os.PathLike, rows: list[dict]) -> Path:
+    """Rewrite a whole JSON-lines file atomically (metrics files are small)."""
+    return write_atomic(path, "".join(json.dumps(r, default=_jsonable) + "\n" for r in rows))
+
+
+def read_jsonl(path: str | os.PathLike) -> list[dict]:
+    path = Path(path)
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def save_params(path: str | os.PathLike, params, meta: dict[str, Any]) -> Path:
+    """One self-describing msgpack file: parameters (a nested dict of arrays) and JSON metadata."""
+    from flax import serialization
+
+    tree = {"meta": json.dumps(meta, default=_jsonable), "params": jax.tree.map(np.asarray, params)}
+    return write_atomic(path, serialization.msgpack_serialize(tree))
+
+
+def load_params(path: str | os.PathLike) -> tuple[dict, dict[str, Any]]:
+    """Inverse of `save_params`: (params as numpy arrays, metadata). One-line error if unreadable."""
+    from flax import serialization
+
+    path = Path(path)
+    try:
+        tree = serialization.msgpack_restore(path.read_bytes())
+        return tree["params"], json.loads(tree["meta"])
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no such parameter file") from None
+    except Exception as e:  # msgpack/unicode/key errors all mean the same to a user
+        raise ValueError(f"{path}: not a valid upq_jax parameter file ({type(e).__name__}: {e})") from None

@@ -1,0 +1,41 @@
+"""Policy evaluation as one jitted rollout: E episodes in parallel, each to its end.
+
+`act_fn(params, obs [E, O]) -> action [E, A]` is a deterministic policy. Everything is pure,
+so evaluation of several runs or agents is ``jax.vmap`` over params (and keys).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+
+
+def episode_returns(
+    env, act_fn: Callable, params, key: jax.Array, num_episodes: int
+) -> tuple[jax.Array, jax.Array]:
+    """Run `num_episodes` fresh episodes to termination or the time limit.
+
+    Returns (returns [E] float32, lengths [E] int32); each episode is counted once, from its
+    reset to its first end (the auto-reset episodes that follow are ignored).
+    """
+    state = env.reset(key, num_episodes)
+
+    def body(carry, _):
+        state, ret, length, alive = carry
+        action = act_fn(params, state.obs)
+        state, tr = env.step(state, action)
+        ret = ret + jnp.where(alive, tr.reward, 0.0)
+        length = length + alive.astype(jnp.int32)
+        alive = alive & ~(tr.terminated | tr.truncated)
+        return (state, ret, length, alive), None
+
+    init = (
+        state,
+        jnp.zeros((num_episodes,), jnp.float32),
+        jnp.zeros((num_episodes,), jnp.int32),
+        jnp.ones((num_episodes,), bool),
+    )
+    (_, ret, length, _), _ = jax.lax.scan(body, init, None, length=env.max_episode_steps)
+    return ret, length

@@ -1,0 +1,85 @@
+"""Offline pretraining of N CQL agents as one jitted, vmapped program.
+
+An epoch is ``jit(vmap(agent_epoch))``: each agent runs `steps` CQL updates in a `lax.scan`,
+sampling its own batches from the on-device dataset. The output layout (`save_ensemble`) is
+what fine-tuning loads: stacked member parameters ``[N, ...]``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from upq_jax import cql
+from upq_jax.checkpoint import load_params, save_params
+from upq_jax.data.dataset import Dataset, sample
+from upq_jax.ensemble import deterministic_ensemble_action
+from upq_jax.evaluate import episode_returns
+from upq_jax.networks import AgentSpec
+
+
+def init_agents(key: jax.Array, config: cql.CQLConfig, n_agents: int) -> cql.CQLState:
+    """N independently seeded agents, stacked on axis 0."""
+    return jax.vmap(cql.init, in_axes=(0, None))(jax.random.split(key, n_agents), config)
+
+
+def make_epoch_fn(steps: int, batch_size: int):
+    """jitted ``(states [N], keys [N], dataset, hparams) -> (states, mean metrics [N])``."""
+
+    def agent_epoch(state, key, dataset: Dataset, hparams: cql.CQLHParams):
+        def body(st, k):
+            k_batch, k_update = jax.random.split(k)
+            return cql.update(st, sample(dataset, k_batch, batch_size), k_update, hparams)
+
+        state, metrics = jax.lax.scan(body, state, jax.random.split(key, steps))
+        return state, jax.tree.map(jnp.mean, metrics)
+
+    return jax.jit(jax.vmap(agent_epoch, in_axes=(0, 0, None, None)))
+
+
+def make_eval_fn(env, num_episodes: int):
+    """jitted ``(states [N], key) -> (agent returns [N, E], ensemble returns [E])``.
+
+    Deterministic policies: tanh(mu_i) for each agent, tanh(mu_E) for the ensemble (Eq. 2).
+    """
+    spec_of = lambda states: states.config.spec
+
+    def evaluate(states: cql.CQLState, key):
+        spec = spec_of(states)
+        single = lambda p, obs: jnp.tanh(spec.actor_apply(p, obs)[0])
+        ens = lambda p, obs: deterministic_ensemble_action(spec.actor_apply, p, obs)
+        k_agents, k_ens = jax.random.split(key)
+        n = jax.tree.leaves(states.actor)[0].shape[0]
+        agent_ret, _ = jax.vmap(episode_returns, in_axes=(None, None, 0, 0, None))(
+            env, single, states.actor, jax.random.split(k_agents, n), num_episodes
+        )
+        ens_ret, _ = episode_returns(env, ens, states.actor, k_ens, num_episodes)
+        return agent_ret, ens_ret
+
+    return jax.jit(evaluate)
+
+
+def save_ensemble(path: str | Path, states: cql.CQLState, meta: dict) -> Path:
+    """Write the N agents' actor, critic, target critic and temperature (stacked) to one file."""
+    spec = states.config.spec
+    params = {
+        "actor": states.actor,
+        "critic": states.critic,
+        "target_critic": states.target_critic,
+        "log_alpha": states.log_alpha,
+    }
+    meta = {**meta, "obs_dim": spec.obs_dim, "action_dim": spec.action_dim,
+            "hidden": list(spec.hidden), "n_members": int(states.log_alpha.shape[0])}
+    return save_params(path, params, meta)
+
+
+def load_ensemble(path: str | Path) -> tuple[AgentSpec, dict, dict]:
+    """(spec, stacked params {actor, critic, target_critic, log_alpha}, metadata)."""
+    params, meta = load_params(path)
+    missing = {"actor", "critic", "target_critic", "log_alpha"} - set(params)
+    if missing:
+        raise ValueError(f"{path}: not a pretrained ensemble (missing {sorted(missing)})")
+    spec = AgentSpec(int(meta["obs_dim"]), int(meta["action_dim"]), tuple(meta["hidden"]))
+    return spec, jax.tree.map(jnp.asarray, params), meta

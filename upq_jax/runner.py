@@ -1,0 +1,97 @@
+"""The host-side epoch loop shared by pretraining and fine-tuning.
+
+Each epoch is one call of a jitted function (inside: one `lax.scan`); between epochs this loop
+checks for non-finite metrics, evaluates, appends a metrics row (JSON lines, rewritten
+atomically), checkpoints, and shows progress with an ETA. Resuming restores the latest
+checkpoint and continues; per-epoch keys are derived from the epoch index, so a resumed run
+ends with the same parameters as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from upq_jax.checkpoint import Checkpointer, read_jsonl, write_jsonl
+
+
+class TrainingDiverged(RuntimeError):
+    """A loss or metric became NaN/inf; the message names the step and the last checkpoint."""
+
+
+@dataclasses.dataclass
+class EpochLoop:
+    """What to run; `epoch_fn(state, epoch) -> (state, metrics)` with host (numpy) metrics."""
+
+    name: str
+    n_epochs: int
+    steps_per_epoch: int
+    epoch_fn: Callable[[Any, int], tuple[Any, dict[str, Any]]]
+    eval_fn: Callable[[Any, int], dict[str, Any]] | None = None
+    eval_every: int = 1
+    eval_initial: bool = False
+    checkpointer: Checkpointer | None = None
+    ckpt_every: int = 10
+    metrics_path: Path | None = None
+    postfix: Callable[[dict[str, Any]], dict[str, Any]] | None = None
+    progress: bool = True
+
+
+def _first_nonfinite(metrics: dict[str, Any]) -> str | None:
+    for k, v in metrics.items():
+        arr = np.asarray(v)
+        if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
+            return k
+    return None
+
+
+def run(loop: EpochLoop, state, resume: bool = False):
+    """Run epochs [start, n_epochs); returns (state, rows). Raises `TrainingDiverged` on NaN/inf."""
+    ckpt, start, rows = loop.checkpointer, 0, []
+    if resume and ckpt is not None and ckpt.latest_step() is not None:
+        start = ckpt.latest_step()
+        state, _ = ckpt.restore(start, state)
+        rows = [r for r in read_jsonl(loop.metrics_path) if r["epoch"] <= start] if loop.metrics_path else []
+    last_ckpt = str(ckpt.path(start)) if (ckpt is not None and start > 0) else "none"
+
+    def record(row):
+        rows.append(row)
+        if loop.metrics_path is not None:
+            write_jsonl(loop.metrics_path, rows)
+
+    if loop.eval_initial and start == 0 and loop.eval_fn is not None:
+        record({"epoch": 0, **loop.eval_fn(state, 0), "wall_s": 0.0})
+
+    t0 = time.perf_counter()
+    bar = tqdm(total=loop.n_epochs, initial=start, desc=loop.name, unit="epoch",
+               disable=not loop.progress, dynamic_ncols=True)
+    try:
+        for epoch in range(start, loop.n_epochs):
+            state, metrics = loop.epoch_fn(state, epoch)
+            bad = _first_nonfinite(metrics)
+            if bad is not None:
+                first, last = epoch * loop.steps_per_epoch + 1, (epoch + 1) * loop.steps_per_epoch
+                raise TrainingDiverged(
+                    f"{loop.name}: non-finite {bad} in epoch {epoch + 1} (update steps "
+                    f"{first}-{last}); last checkpoint: {last_ckpt}"
+                )
+            done = epoch + 1
+            row = {"epoch": done, **{k: np.asarray(v).tolist() for k, v in metrics.items()}}
+            if loop.eval_fn is not None and (done % loop.eval_every == 0 or done == loop.n_epochs):
+                row.update(loop.eval_fn(state, done))
+            row["wall_s"] = time.perf_counter() - t0
+            record(row)
+            if ckpt is not None and (done % loop.ckpt_every == 0 or done == loop.n_epochs):
+                last_ckpt = str(ckpt.save(done, state, {"epoch": done}))
+            bar.update(1)
+            if loop.postfix is not None:
+                bar.set_postfix(loop.postfix(row), refresh=False)
+    finally:
+        bar.close()
+    return state, rows
