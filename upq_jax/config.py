@@ -1,0 +1,122 @@
+"""User-facing configuration of every stage, and the presets (`paper`, `quick`, `test`).
+
+`paper` is the paper's setting (Off2OnRL / CQL defaults where the paper is silent); `quick`
+finishes in minutes on a laptop CPU and is NOT comparable to the paper; `test` is the tiny
+end-to-end configuration CI runs.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+from pathlib import Path
+from typing import Literal
+
+Backend = Literal["mjx", "mujoco"]
+Sampling = Literal["balanced", "uniform", "symmetric"]
+PRESETS = ("paper", "quick", "test")
+
+
+@dataclasses.dataclass
+class DataConfig:
+    """Where the offline dataset comes from (see `upq_jax.data.resolve_dataset`)."""
+
+    dataset: Path | None = None
+    """an HDF5 file in D4RL layout; default: D4RL folder, Minari, then the generated cache"""
+    size: int | None = None
+    """transitions to generate when no dataset exists (default: D4RL's size for the task)"""
+    backend: Backend = "mjx"
+    """environment backend for generation"""
+    seed: int = 0
+
+
+@dataclasses.dataclass
+class PretrainConfig:
+    """N CQL agents trained offline with different seeds (CQL official defaults)."""
+
+    n_agents: int = 4
+    epochs: int = 1000
+    steps_per_epoch: int = 1000
+    batch_size: int = 256
+    hidden: tuple[int, ...] = (256, 256)
+    min_q_weight: float = 5.0
+    with_lagrange: bool = False
+    lagrange_threshold: float = 10.0
+    num_random: int = 10
+    bc_steps: int = 40_000
+    deterministic_backup: bool = True
+    next_actions_at: Literal["next_obs", "obs"] = "next_obs"
+    actor_lr: float = 1e-4
+    critic_lr: float = 3e-4
+    eval_every: int = 50
+    eval_episodes: int = 10
+    ckpt_every: int = 50
+    backend: Backend = "mjx"
+    """environment backend for evaluation"""
+    seed: int = 0
+
+
+@dataclasses.dataclass
+class FinetuneConfig:
+    """Online fine-tuning of the pretrained ensemble (Off2OnRL official defaults)."""
+
+    betas: tuple[float, ...] = (0.1, 0.01, 0.001, 0.0)
+    """uncertainty penalties; 0 is Off2OnRL; all betas x seeds run as one vmapped program"""
+    seeds: int = 1
+    epochs: int = 200
+    env_steps_per_epoch: int = 1000
+    updates_per_epoch: int = 1000
+    first_epoch_multiplier: int = 10
+    """the first epoch runs this many times `updates_per_epoch` updates (official code)"""
+    batch_size: int = 256
+    density_batch_size: int = 256
+    sampling: Sampling = "balanced"
+    init_online_fraction: float = 0.5
+    temperature: float = 5.0
+    target: Literal["member", "ensemble"] = "member"
+    lr: float = 3e-4
+    gamma: float = 0.99
+    tau: float = 5e-3
+    init_alpha: float = 1.0
+    online_capacity: int | None = None
+    """online ring size (default: every online step of the run)"""
+    eval_every: int = 1
+    eval_episodes: int = 10
+    ckpt_every: int = 10
+    backend: Backend = "mujoco"
+    """environment backend for collection and evaluation"""
+    seed: int = 0
+
+
+def preset(name: str) -> tuple[DataConfig, PretrainConfig, FinetuneConfig]:
+    """Default configs of a preset; unknown names raise a one-line ValueError."""
+    if name not in PRESETS:
+        raise ValueError(f"unknown preset {name!r}; valid presets: {', '.join(PRESETS)}")
+    data, pre, fine = DataConfig(), PretrainConfig(), FinetuneConfig()
+    if name == "quick":
+        data.size = 100_000
+        pre = dataclasses.replace(pre, epochs=20, steps_per_epoch=500, hidden=(128, 128), bc_steps=2_000,
+                                  eval_every=10, ckpt_every=10, eval_episodes=5)
+        fine = dataclasses.replace(fine, epochs=10, env_steps_per_epoch=500, updates_per_epoch=500,
+                                   first_epoch_multiplier=1, eval_episodes=5, ckpt_every=5)
+    elif name == "test":
+        data.size = 4_000
+        pre = dataclasses.replace(pre, n_agents=2, epochs=2, steps_per_epoch=20, batch_size=32,
+                                  hidden=(32, 32), num_random=2, bc_steps=10, eval_every=2,
+                                  eval_episodes=2, ckpt_every=1)
+        fine = dataclasses.replace(fine, betas=(0.01, 0.0), epochs=2, env_steps_per_epoch=50,
+                                   updates_per_epoch=20, first_epoch_multiplier=2, batch_size=32,
+                                   density_batch_size=32, eval_episodes=2, ckpt_every=1)
+    return data, pre, fine
+
+
+def to_dict(cfg) -> dict:
+    d = dataclasses.asdict(cfg)
+    return json.loads(json.dumps(d, default=str))
+
+
+def fingerprint(*cfgs) -> str:
+    """A short stable hash of configs (what makes a cached stage reusable)."""
+    blob = json.dumps([to_dict(c) for c in cfgs], sort_keys=True)
+    return hashlib.sha256(blob.encode()).hexdigest()[:16]

@@ -1,0 +1,177 @@
+"""Online training of an ensemble agent with balanced replay: env and learner in one program.
+
+One epoch (`make_epoch_fn`) is a single jitted call, vmapped over the runs axis R (betas x
+seeds): a `lax.scan` of `env_steps` steps of the stochastic ensemble policy in the batched
+env, one insertion of those transitions into the replay ring, then `n_chunks` x a `lax.scan`
+of `updates` steps, each of which samples a batch (balanced / uniform / symmetric), rewrites
+the sampled priorities from the density-ratio net (balanced mode), takes one density-net step
+and one UPQ step (`upq.update`; beta = 0 is Off2OnRL). This is the official Off2OnRL order:
+collect an epoch of experience, then train on it.
+
+The offline dataset is not part of the per-run state: it is passed to the epoch once and
+shared (unbatched) by every run, so a sweep holds one copy of it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from upq_jax import density, replay, upq
+from upq_jax.ensemble import deterministic_ensemble_action, sample_ensemble_action
+from upq_jax.evaluate import episode_returns
+from upq_jax.types import Transition
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    """Static shape of an epoch."""
+
+    env_steps: int = 1000
+    updates: int = 1000
+    batch_size: int = 256
+    density_batch_size: int = 256
+    sampling: replay.SampleMode = "balanced"
+    num_envs: int = 1
+    """parallel collection envs per run (1 for fine-tuning, as Off2OnRL)"""
+
+    @property
+    def uses_density(self) -> bool:
+        return self.sampling == "balanced"
+
+
+@struct.dataclass
+class FinetuneHParams:
+    agent: upq.UPQHParams
+    density: density.DensityHParams
+
+
+@struct.dataclass
+class FinetuneState:
+    """One run; replay.offline is None here (the shared dataset is an argument of the epoch)."""
+
+    agent: upq.UPQState
+    density: density.DensityState
+    replay: replay.ReplayState
+    env: object
+    key: jax.Array
+    env_steps: jax.Array
+
+
+def init_runs(
+    keys: jax.Array,
+    agent: upq.UPQState,
+    offline: Transition,
+    env,
+    loop: LoopConfig,
+    capacity: int,
+    init_online_fraction: float = 0.5,
+    density_hidden: tuple[int, ...] = (256, 256),
+) -> FinetuneState:
+    """R runs (one per key [R]) starting from the same agent; leaves get a leading R axis."""
+    spec = agent.config.spec
+    rep = replay.init(offline, capacity, init_online_fraction, loop.env_steps * loop.num_envs)
+    rep = rep.replace(offline=None)
+    dcfg = density.DensityConfig(spec.obs_dim, spec.action_dim, density_hidden)
+
+    def one(key):
+        k_density, k_env, k_run = jax.random.split(key, 3)
+        return FinetuneState(
+            agent=agent,
+            density=density.init(k_density, dcfg),
+            replay=rep,
+            env=env.reset(k_env, loop.num_envs),
+            key=k_run,
+            env_steps=jnp.zeros((), jnp.int32),
+        )
+
+    return jax.vmap(one)(keys)
+
+
+def _flatten_steps(tr: Transition) -> Transition:
+    """[T, E, ...] -> [T * E, ...]."""
+    return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), tr)
+
+
+def _collect(state: FinetuneState, env, loop: LoopConfig, key):
+    spec = state.agent.config.spec
+
+    def body(env_state, k):
+        action, _ = sample_ensemble_action(spec.actor_apply, state.agent.actor, env_state.obs, k)
+        env_state, tr = env.step(env_state, action)
+        done = tr.terminated | tr.truncated
+        return env_state, (tr, done, env_state.last_return)
+
+    env_state, (tr, done, last_ret) = jax.lax.scan(body, state.env, jax.random.split(key, loop.env_steps))
+    stats = {"train_episodes": jnp.sum(done), "train_return_sum": jnp.sum(jnp.where(done, last_ret, 0.0))}
+    return env_state, _flatten_steps(tr), stats
+
+
+def _train_step(carry, key, hp: FinetuneHParams, loop: LoopConfig):
+    agent, dens, rep = carry
+    k_rl, k_off, k_on, k_upd = jax.random.split(key, 4)
+    batch, idx = replay.sample(rep, k_rl, loop.batch_size, loop.sampling)
+    metrics = {"online_fraction": jnp.mean(replay.is_online(rep, idx).astype(jnp.float32))}
+    if loop.uses_density:
+        off, _ = replay.sample_offline(rep, k_off, loop.density_batch_size)
+        on, _ = replay.sample_online(rep, k_on, loop.density_batch_size)
+        prio = density.priorities(dens, batch.obs, batch.action, off.obs, off.action, hp.density)
+        rep = replay.set_priorities(rep, idx, prio)
+        dens, dm = density.update(dens, off, on, hp.density)
+        metrics.update({f"density_{k}": v for k, v in dm.items()})
+        metrics["priority_mean"] = jnp.mean(prio)
+    agent, am = upq.update(agent, batch, k_upd, hp.agent)
+    metrics.update(am)
+    return (agent, dens, rep), metrics
+
+
+def make_epoch_fn(env, loop: LoopConfig):
+    """jitted ``(states [R], hparams [R], offline, n_chunks) -> (states, metrics [R])``.
+
+    n_chunks (a traced int) repeats the update scan: Off2OnRL's first epoch trains 10x longer.
+    """
+
+    def epoch(state: FinetuneState, hp: FinetuneHParams, offline: Transition, n_chunks):
+        key, k_collect, k_train = jax.random.split(state.key, 3)
+        env_state, new, cmetrics = _collect(state, env, loop, k_collect)
+        rep = replay.add(state.replay.replace(offline=offline), new)
+
+        def chunk(i, carry):
+            inner, sums = carry
+            keys = jax.random.split(jax.random.fold_in(k_train, i), loop.updates)
+            inner, m = jax.lax.scan(lambda c, k: _train_step(c, k, hp, loop), inner, keys)
+            return inner, jax.tree.map(lambda s, x: s + jnp.mean(x), sums, m)
+
+        inner = (state.agent, state.density, rep)
+        shapes = jax.eval_shape(lambda c, k: _train_step(c, k, hp, loop)[1], inner, k_train)
+        zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, jnp.float32), shapes)
+        (agent, dens, rep), sums = jax.lax.fori_loop(0, n_chunks, chunk, (inner, zeros))
+        metrics = jax.tree.map(lambda s: s / n_chunks, sums)
+        metrics.update(cmetrics)
+        metrics["online_mass_fraction"] = replay.online_mass_fraction(rep)
+        env_steps = state.env_steps + loop.env_steps * loop.num_envs
+        new_state = state.replace(
+            agent=agent, density=dens, replay=rep.replace(offline=None), env=env_state, key=key,
+            env_steps=env_steps,
+        )
+        return new_state, metrics
+
+    return jax.jit(jax.vmap(epoch, in_axes=(0, 0, None, None)))
+
+
+def make_eval_fn(env, num_episodes: int):
+    """jitted ``(states [R], key) -> returns [R, E]`` of the deterministic ensemble policy tanh(mu_E)."""
+
+    def evaluate(states: FinetuneState, key):
+        spec = states.agent.config.spec
+        act = lambda actor, obs: deterministic_ensemble_action(spec.actor_apply, actor, obs)
+        r = states.key.shape[0]
+        ret, _ = jax.vmap(episode_returns, in_axes=(None, None, 0, 0, None))(
+            env, act, states.agent.actor, jax.random.split(key, r), num_episodes
+        )
+        return ret
+
+    return jax.jit(evaluate)
