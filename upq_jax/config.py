@@ -112,11 +112,11 @@ def preset(name: str) -> tuple[DataConfig, PretrainConfig, FinetuneConfig]:
 
 
 def to_dict(cfg) -> dict:
-    d = dataclasses.asdict(cfg)
-    return json.loads(json.dumps(d, default=str))
+    return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
 
 
-def fingerprint(*cfgs) -> str:
-    """A short stable hash of configs (what makes a cached stage reusable)."""
-    blob = json.dumps([to_dict(c) for c in cfgs], sort_keys=True)
+def fingerprint(*parts) -> str:
+    """A short stable hash of configs and plain values (what makes a cached stage reusable)."""
+    blob = json.dumps([to_dict(p) if dataclasses.is_dataclass(p) else p for p in parts],
+                      sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]

@@ -1,0 +1,194 @@
+"""`python -m upq_jax <command>`: data, pretrain, finetune, run, bench, tasks.
+
+Every user error (unknown task or preset, a bad dataset file, an unwritable folder, a missing
+GPU, a diverged run) ends with one line on stderr and exit status 2.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+from typing import Literal
+
+import tyro
+
+from upq_jax import config as C
+
+COMMANDS = {
+    "tasks": "list the tasks, environments and where datasets are looked for",
+    "data": "resolve or generate offline datasets and report their statistics",
+    "pretrain": "pretrain N CQL agents offline (stages: data, pretrain)",
+    "finetune": "fine-tune the ensemble online with UPQ / Off2OnRL (stages: data, pretrain, finetune)",
+    "run": "the whole pipeline: data, pretrain, finetune, report (table + curves)",
+    "bench": "benchmarks (update, env, pretrain, finetune, data); JSON output",
+}
+
+
+@dataclasses.dataclass
+class RunArgs:
+    """Run the pipeline into a results folder; stages already done there are skipped."""
+
+    task: str = "walker2d-medium-replay"
+    """a D4RL task, e.g. walker2d-medium-replay, hopper-medium, halfcheetah-random"""
+    preset: str = "paper"
+    """paper | quick (minutes on a CPU; not comparable to the paper) | test (tiny, for CI)"""
+    out: Path | None = None
+    """results folder (default results/<task>/<preset>)"""
+    force: bool = False
+    """redo stages whose config changed (deletes their old results)"""
+    device: Literal["auto", "cpu", "gpu"] = "auto"
+    """require a device kind; 'gpu' fails clearly when JAX sees none"""
+    no_progress: bool = False
+    ensemble: Path | None = None
+    """(finetune) start from this pretrained ensemble file instead of pretraining"""
+    data: C.DataConfig = dataclasses.field(default_factory=C.DataConfig)
+    pretrain: C.PretrainConfig = dataclasses.field(default_factory=C.PretrainConfig)
+    finetune: C.FinetuneConfig = dataclasses.field(default_factory=C.FinetuneConfig)
+
+
+def _preset_from_argv(argv: list[str]) -> str:
+    for i, a in enumerate(argv):
+        if a == "--preset" and i + 1 < len(argv):
+            return argv[i + 1]
+        if a.startswith("--preset="):
+            return a.split("=", 1)[1]
+    return "paper"
+
+
+def _check_device(kind: str) -> None:
+    import jax
+
+    if kind == "gpu" and jax.default_backend() != "gpu":
+        raise ValueError(
+            f"--device gpu was requested but JAX sees only {jax.default_backend()} devices "
+            "(install the cuda extra: pip install -e .[cuda]); use --device auto or cpu"
+        )
+
+
+def _pipeline(cmd: str, argv: list[str]) -> int:
+    from upq_jax import pipeline as P
+    from upq_jax.envs import parse_task
+
+    data, pre, fine = C.preset(_preset_from_argv(argv))
+    default = RunArgs(data=data, pretrain=pre, finetune=fine)
+    args = tyro.cli(RunArgs, args=argv, default=default, prog=f"python -m upq_jax {cmd}",
+                    description=COMMANDS[cmd])
+    C.preset(args.preset)  # validates the name
+    env, kind = parse_task(args.task)
+    if kind is None:
+        raise ValueError(f"task {args.task!r} names an environment but no dataset; e.g. {env}-medium-replay")
+    task = f"{env}-{kind}"
+    _check_device(args.device)
+    st = P.Stages(task, args.preset, args.data, args.pretrain, args.finetune,
+                  args.out or P.default_out(task, args.preset), args.force, not args.no_progress)
+    upto = {"pretrain": "pretrain", "finetune": "finetune", "run": "report"}[cmd]
+    P.run_all(st, upto=upto, ensemble=args.ensemble)
+    return 0
+
+
+@dataclasses.dataclass
+class DataArgs:
+    """Resolve (or generate) datasets and print their statistics."""
+
+    tasks: tuple[str, ...] = ()
+    """tasks to build, e.g. hopper-medium walker2d-medium-replay"""
+    all: bool = False
+    """all 12 paper tasks (and the expert datasets they need)"""
+    size: int | None = None
+    """transitions per generated dataset (default: D4RL's sizes)"""
+    backend: C.Backend = "mjx"
+    seed: int = 0
+    json_out: Path | None = None
+    """also write the statistics as JSON here"""
+
+
+def _data(argv: list[str]) -> int:
+    from upq_jax import pipeline as P
+    from upq_jax.envs import TASKS
+
+    args = tyro.cli(DataArgs, args=argv, prog="python -m upq_jax data", description=COMMANDS["data"])
+    tasks = list(TASKS) if args.all else list(args.tasks)
+    if not tasks:
+        raise ValueError("name at least one task (e.g. `data hopper-medium`) or pass --all")
+    rows = []
+    for task in tasks:
+        st = P.Stages(task, "data", C.DataConfig(size=args.size, backend=args.backend, seed=args.seed),
+                      C.PretrainConfig(), C.FinetuneConfig(), Path("."), progress=True)
+        _, info = P.resolve(st)
+        rows.append(dataclasses.asdict(info))
+    print(P.format_datasets(rows))
+    if args.json_out:
+        from upq_jax.checkpoint import write_json
+
+        write_json(args.json_out, rows)
+    return 0
+
+
+@dataclasses.dataclass
+class BenchArgs:
+    """Run benchmarks and write their JSON records."""
+
+    what: Literal["update", "env", "pretrain", "finetune", "data", "all"] = "all"
+    out: Path = Path("bench.json")
+    small: bool = False
+    """small sizes (for a CPU smoke run; figures then say so)"""
+
+
+def _bench(argv: list[str]) -> int:
+    from upq_jax import bench
+
+    args = tyro.cli(BenchArgs, args=argv, prog="python -m upq_jax bench", description=COMMANDS["bench"])
+    records = bench.run(args.what, small=args.small)
+    from upq_jax.checkpoint import write_json
+
+    write_json(args.out, records)
+    for r in records:
+        print(json.dumps({k: v for k, v in r.items() if k != "times"}))
+    print(f"wrote {args.out}")
+    return 0
+
+
+def _tasks(argv: list[str]) -> int:
+    from upq_jax.data import default_paths
+    from upq_jax.envs import ENV_NAMES, TASKS
+
+    if argv:
+        raise ValueError(f"tasks takes no arguments, got {' '.join(argv)}")
+    print("environments: " + ", ".join(ENV_NAMES))
+    print("paper tasks:  " + ", ".join(TASKS))
+    for name, path in default_paths().items():
+        print(f"{name:8s} datasets: {path}")
+    return 0
+
+
+def _usage() -> str:
+    lines = ["usage: python -m upq_jax <command> [options]   (<command> --help for its options)", ""]
+    lines += [f"  {name:9s} {text}" for name, text in COMMANDS.items()]
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(_usage())
+        return 0
+    cmd, rest = argv[0], argv[1:]
+    if cmd not in COMMANDS:
+        print(f"error: unknown command {cmd!r}; valid commands: {', '.join(COMMANDS)}", file=sys.stderr)
+        return 2
+    from upq_jax.runner import TrainingDiverged
+
+    handlers = {"tasks": _tasks, "data": _data, "bench": _bench}
+    try:
+        if cmd in handlers:
+            return handlers[cmd](rest)
+        return _pipeline(cmd, rest)
+    except (ValueError, FileNotFoundError, ImportError, TrainingDiverged) as e:
+        print(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

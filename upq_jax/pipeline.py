@@ -1,0 +1,363 @@
+"""The product: stages data -> pretrain -> finetune -> report, cached in one results folder.
+
+Layout of a results folder (default ``results/<task>/<preset>``)::
+
+    config.json                 what was asked for (task, preset, every stage's config)
+    dataset.json                which dataset was used (source, path, statistics)
+    pretrain/  stage.json, metrics.jsonl, ckpt/, ensemble.msgpack, done.json
+    finetune/  stage.json, metrics.jsonl, ckpt/, done.json
+    summary.json, summary.md, curves.png
+
+A stage whose ``done.json`` carries the same fingerprint (its config and everything upstream)
+is skipped; an unfinished stage resumes from its latest checkpoint; a stage whose fingerprint
+differs stops with an error unless ``force`` is set (then it and the stages after it are redone).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from upq_jax import config as C
+from upq_jax import cql, density, pretrain, pytree, runner, upq
+from upq_jax import finetune as F
+from upq_jax.checkpoint import Checkpointer, read_jsonl, write_json
+from upq_jax.data import Dataset, DatasetInfo, resolve_dataset
+from upq_jax.envs import make_env, normalized_score, parse_task
+from upq_jax.networks import AgentSpec
+from upq_jax.paper import method_name
+
+Log = Callable[[str], None]
+
+
+class ResultsFolderError(ValueError):
+    """The results folder holds something else, or cannot be written."""
+
+
+@dataclasses.dataclass
+class Stages:
+    """Everything one pipeline run needs."""
+
+    task: str
+    preset: str
+    data: C.DataConfig
+    pretrain: C.PretrainConfig
+    finetune: C.FinetuneConfig
+    out: Path
+    force: bool = False
+    progress: bool = True
+
+
+def default_out(task: str, preset: str) -> Path:
+    return Path("results") / task / preset
+
+
+def _check_writable(path: Path) -> None:
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".write_probe"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise ResultsFolderError(f"results folder {path} is not writable ({e.strerror}); choose another with --out") from None
+
+
+def prepare_out(st: Stages) -> Path:
+    """Create/validate the results folder: a different task or preset there is an error."""
+    out = st.out
+    _check_writable(out)
+    cfg_path = out / "config.json"
+    want = {"task": st.task, "preset": st.preset}
+    if cfg_path.exists():
+        have = json.loads(cfg_path.read_text())
+        if {k: have.get(k) for k in want} != want and not st.force:
+            raise ResultsFolderError(
+                f"{out} holds results of task={have.get('task')} preset={have.get('preset')}; "
+                "pass --force to overwrite or choose another --out"
+            )
+    write_json(cfg_path, {**want, "data": C.to_dict(st.data), "pretrain": C.to_dict(st.pretrain),
+                          "finetune": C.to_dict(st.finetune)})
+    return out
+
+
+def _stage_dir(out: Path, name: str, fp: str, force: bool, log: Log) -> tuple[Path, bool]:
+    """(folder, done) for a stage; clears it when forced or when it belongs to another config."""
+    d = out / name
+    done, stage = d / "done.json", d / "stage.json"
+    if d.exists():
+        old = json.loads(stage.read_text()).get("fingerprint") if stage.exists() else None
+        if force or (old is not None and old != fp):
+            if not force:
+                raise ResultsFolderError(
+                    f"{d} was made with a different {name} config (or upstream data); "
+                    "pass --force to redo it or choose another --out"
+                )
+            log(f"[{name}] --force: removing {d}")
+            shutil.rmtree(d)
+        elif done.exists():
+            log(f"[{name}] done already ({d}); skipping")
+            return d, True
+        elif stage.exists():
+            log(f"[{name}] resuming unfinished stage in {d}")
+    d.mkdir(parents=True, exist_ok=True)
+    write_json(stage, {"fingerprint": fp})
+    return d, False
+
+
+# ----------------------------------------------------------------------------- data
+def resolve(st: Stages, log: Log = print) -> tuple[Dataset, DatasetInfo]:
+    """The task's dataset: --dataset, D4RL folder, Minari, generated cache, else generate it."""
+    from upq_jax.generate import build_dataset
+
+    def generate(task, path):
+        log(f"[data] no dataset found for {task}; generating it into {path}")
+        build_dataset(task, path, size=st.data.size, backend=st.data.backend, seed=st.data.seed,
+                      progress=st.progress, log=log)
+
+    cache = None
+    if st.data.size is not None:  # a reduced-size dataset never shadows the full-size cache
+        from upq_jax.data import default_paths
+
+        cache = default_paths()["cache"] / f"n{st.data.size}"
+    return resolve_dataset(st.task, dataset_path=st.data.dataset, cache_dir=cache,
+                           generate_fn=generate, log=log)
+
+
+def stage_data(st: Stages, log: Log = print) -> tuple[Dataset, DatasetInfo]:
+    dataset, info = resolve(st, log)
+    write_json(st.out / "dataset.json", dataclasses.asdict(info))
+    return dataset, info
+
+
+def format_datasets(infos: list[dict]) -> str:
+    """A Markdown table of dataset statistics (rows are `DatasetInfo` dicts)."""
+    lines = ["| task | source | transitions | episodes | return mean +- std | normalised |",
+             "|---|---|---|---|---|---|"]
+    for i in infos:
+        score = "-" if i.get("score_mean") is None else f"{i['score_mean']:.1f} +- {i['score_std']:.1f}"
+        lines.append(f"| {i['task']} | {i['source']} | {i['n_transitions']} | {i['n_episodes']} | "
+                     f"{i['return_mean']:.1f} +- {i['return_std']:.1f} | {score} |")
+    return "\n".join(lines)
+
+
+def _data_fingerprint(info: DatasetInfo) -> dict:
+    return {"source": info.source, "path": str(info.path), "n": info.n_transitions,
+            "return_mean": info.return_mean}
+
+
+# ----------------------------------------------------------------------------- pretrain
+def stage_pretrain(st: Stages, dataset: Dataset, info: DatasetInfo, log: Log = print) -> Path:
+    cfg = st.pretrain
+    fp = C.fingerprint(cfg, _data_fingerprint(info))
+    d, done = _stage_dir(st.out, "pretrain", fp, st.force, log)
+    ens_path = d / "ensemble.msgpack"
+    if done:
+        return ens_path
+    env = make_env(st.task, cfg.backend)
+    spec = AgentSpec(env.obs_dim, env.action_dim, cfg.hidden)
+    ccfg = cql.CQLConfig(spec, cfg.num_random, cfg.with_lagrange, cfg.deterministic_backup,
+                         cfg.next_actions_at, cfg.bc_steps)
+    hp = cql.CQLHParams.create(env.action_dim, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr,
+                               alpha_lr=cfg.actor_lr, min_q_weight=cfg.min_q_weight,
+                               lagrange_threshold=cfg.lagrange_threshold)
+    key = jax.random.key(cfg.seed)
+    k_init, k_train, k_eval = jax.random.split(key, 3)
+    states = pretrain.init_agents(k_init, ccfg, cfg.n_agents)
+    epoch_fn = pretrain.make_epoch_fn(cfg.steps_per_epoch, cfg.batch_size)
+    eval_fn = pretrain.make_eval_fn(env, cfg.eval_episodes)
+    env_name = parse_task(st.task)[0]
+    log(f"[pretrain] {cfg.n_agents} CQL agents x {cfg.epochs} epochs x {cfg.steps_per_epoch} updates "
+        f"on {info.n_transitions} transitions ({jax.default_backend()})")
+
+    def epoch(states, e):
+        keys = jax.random.split(jax.random.fold_in(k_train, e), cfg.n_agents)
+        states, m = epoch_fn(states, keys, dataset, hp)
+        return states, {k: np.asarray(v) for k, v in m.items()}
+
+    def evaluate(states, e):
+        agent_ret, ens_ret = (np.asarray(x) for x in eval_fn(states, jax.random.fold_in(k_eval, e)))
+        return {
+            "return_agents": agent_ret.mean(1), "score_agents": normalized_score(env_name, agent_ret.mean(1)),
+            "return_ensemble": float(ens_ret.mean()), "return_ensemble_std": float(ens_ret.std()),
+            "score_ensemble": float(normalized_score(env_name, ens_ret.mean())),
+        }
+
+    loop = runner.EpochLoop(
+        name="pretrain", n_epochs=cfg.epochs, steps_per_epoch=cfg.steps_per_epoch, epoch_fn=epoch,
+        eval_fn=evaluate, eval_every=cfg.eval_every, checkpointer=Checkpointer(d / "ckpt"),
+        ckpt_every=cfg.ckpt_every, metrics_path=d / "metrics.jsonl", progress=st.progress,
+        postfix=lambda r: {k: f"{np.mean(r[k]):.1f}" for k in ("critic_loss", "return_ensemble") if k in r},
+    )
+    states, rows = runner.run(loop, states, resume=True)
+    pretrain.save_ensemble(ens_path, states, {"task": st.task, "dataset": _data_fingerprint(info)})
+    last = next((r for r in reversed(rows) if "return_ensemble" in r), {})
+    write_json(d / "done.json", {"fingerprint": fp, "final_eval": last})
+    log(f"[pretrain] wrote {ens_path}")
+    return ens_path
+
+
+# ----------------------------------------------------------------------------- finetune
+def run_grid(cfg: C.FinetuneConfig) -> list[dict]:
+    """The runs axis: seeds x betas, seed-major."""
+    return [{"beta": float(b), "seed": s} for s in range(cfg.seeds) for b in cfg.betas]
+
+
+def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_path: Path,
+                   log: Log = print) -> Path:
+    cfg = st.finetune
+    fp = C.fingerprint(cfg, _data_fingerprint(info), str(ensemble_path), _file_stamp(ensemble_path))
+    d, done = _stage_dir(st.out, "finetune", fp, st.force, log)
+    if done:
+        return d
+    spec, params, _ = pretrain.load_ensemble(ensemble_path)
+    n = int(params["log_alpha"].shape[0])
+    agent = upq.from_members(upq.UPQConfig(spec, n, cfg.target), params["actor"], params["critic"],
+                             init_alpha=cfg.init_alpha)
+    env = make_env(st.task, cfg.backend)
+    if (env.obs_dim, env.action_dim) != (spec.obs_dim, spec.action_dim):
+        raise ValueError(f"{ensemble_path}: ensemble dims ({spec.obs_dim}, {spec.action_dim}) do not "
+                         f"match {st.task} ({env.obs_dim}, {env.action_dim})")
+    runs = run_grid(cfg)
+    loop_cfg = F.LoopConfig(cfg.env_steps_per_epoch, cfg.updates_per_epoch, cfg.batch_size,
+                            cfg.density_batch_size, cfg.sampling)
+    capacity = cfg.online_capacity or cfg.epochs * cfg.env_steps_per_epoch
+    key = jax.random.key(cfg.seed)
+    k_runs, k_eval = jax.random.split(key)
+    run_keys = jax.numpy.stack([jax.random.fold_in(k_runs, r["seed"]) for r in runs])
+    offline = dataset.transitions
+    states = F.init_runs(run_keys, agent, offline, env, loop_cfg, capacity, cfg.init_online_fraction)
+    hps = pytree.stack([
+        F.FinetuneHParams(
+            upq.UPQHParams.create(env.action_dim, beta=r["beta"], gamma=cfg.gamma, tau=cfg.tau,
+                                  actor_lr=cfg.lr, critic_lr=cfg.lr, alpha_lr=cfg.lr),
+            density.DensityHParams.create(lr=cfg.lr, temperature=cfg.temperature),
+        ) for r in runs
+    ])
+    write_json(d / "stage.json", {"fingerprint": fp, "runs": runs})
+    epoch_fn = F.make_epoch_fn(env, loop_cfg)
+    eval_fn = F.make_eval_fn(env, cfg.eval_episodes)
+    env_name = parse_task(st.task)[0]
+    log(f"[finetune] {len(runs)} runs (betas {list(cfg.betas)} x {cfg.seeds} seeds) x {cfg.epochs} epochs "
+        f"of {cfg.env_steps_per_epoch} env steps, sampling={cfg.sampling}, backend={cfg.backend}")
+
+    def epoch(states, e):
+        n_chunks = cfg.first_epoch_multiplier if e == 0 else 1
+        states, m = epoch_fn(states, hps, offline, n_chunks)
+        m = {k: np.asarray(v) for k, v in m.items()}
+        ep = m.pop("train_episodes")
+        total = m.pop("train_return_sum")  # mean return of the episodes that ended this epoch
+        m["train_return"] = np.array([t / k if k else None for t, k in zip(total, ep)], dtype=object)
+        m["train_episodes"] = ep
+        m["env_steps"] = np.asarray(states.env_steps)
+        return states, m
+
+    def evaluate(states, e):
+        ret = np.asarray(eval_fn(states, jax.random.fold_in(k_eval, e)))
+        return {"return": ret.mean(1), "return_std": ret.std(1),
+                "score": normalized_score(env_name, ret.mean(1)),
+                "eval_env_steps": np.asarray(states.env_steps)}
+
+    loop = runner.EpochLoop(
+        name="finetune", n_epochs=cfg.epochs, steps_per_epoch=cfg.updates_per_epoch, epoch_fn=epoch,
+        eval_fn=evaluate, eval_every=cfg.eval_every, eval_initial=True,
+        checkpointer=Checkpointer(d / "ckpt"), ckpt_every=cfg.ckpt_every,
+        metrics_path=d / "metrics.jsonl", progress=st.progress,
+        postfix=lambda r: {"return": f"{np.nanmean(r['return']):.0f}"} if "return" in r else {},
+    )
+    states, rows = runner.run(loop, states, resume=True)
+    write_json(d / "done.json", {"fingerprint": fp, "runs": runs})
+    return d
+
+
+def _file_stamp(path: Path) -> str:
+    s = os.stat(path)
+    return f"{s.st_size}-{int(s.st_mtime)}"
+
+
+# ----------------------------------------------------------------------------- report
+def summarize(out: Path, task: str, preset: str) -> tuple[dict, dict]:
+    """Final table of a finished (or partial) results folder: ours beside the paper's Table 1."""
+    from upq_jax.paper import paper_value
+
+    env_name = parse_task(task)[0]
+    runs = json.loads((out / "finetune" / "stage.json").read_text())["runs"]
+    rows = [r for r in read_jsonl(out / "finetune" / "metrics.jsonl") if "return" in r]
+    if not rows:
+        raise ValueError(f"{out}: no fine-tuning evaluations yet")
+    steps = np.array([r["eval_env_steps"][0] for r in rows])
+    returns = np.array([r["return"] for r in rows])  # [T, R]
+    table, curves = [], {}
+    pre = out / "pretrain" / "done.json"
+    if pre.exists():
+        ev = json.loads(pre.read_text()).get("final_eval", {})
+        if "return_agents" in ev:
+            agents = np.asarray(ev["return_agents"], np.float64)
+            table.append({"method": "CQL", "return_mean": float(agents.mean()), "return_std": float(agents.std()),
+                          "n": len(agents), "score": float(normalized_score(env_name, agents.mean())),
+                          "paper": paper_value(task, "CQL"),
+                          "note": f"mean of {len(agents)} pretrained agents; ensemble {ev['return_ensemble']:.1f}"})
+    for beta in dict.fromkeys(r["beta"] for r in runs):
+        idx = [i for i, r in enumerate(runs) if r["beta"] == beta]
+        method = method_name(beta)
+        final = returns[-1, idx]
+        curves[method] = (steps, returns[:, idx].T)
+        table.append({"method": method, "beta": beta, "return_mean": float(final.mean()),
+                      "return_std": float(final.std()), "n": len(idx),
+                      "score": float(normalized_score(env_name, final.mean())),
+                      "initial_return": float(returns[0, idx].mean()),
+                      "paper": paper_value(task, method), "note": f"after {int(steps[-1])} env steps"})
+    summary = {"task": task, "preset": preset, "device": jax.devices()[0].device_kind,
+               "env_steps": int(steps[-1]), "table": table,
+               "dataset": json.loads((out / "dataset.json").read_text()) if (out / "dataset.json").exists() else None}
+    return summary, curves
+
+
+def format_table(summary: dict) -> str:
+    lines = [f"{summary['task']} (preset {summary['preset']}, {summary['env_steps']} online env steps, "
+             f"{summary['device']})", "",
+             "| method | return (ours) | normalised | paper (Table 1) | note |", "|---|---|---|---|---|"]
+    for r in summary["table"]:
+        paper = "-" if r.get("paper") is None else f"{r['paper']:.1f}"
+        lines.append(f"| {r['method']} | {r['return_mean']:.1f} +- {r['return_std']:.1f} (n={r['n']}) | "
+                     f"{r['score']:.1f} | {paper} | {r.get('note', '')} |")
+    if summary["preset"] != "paper":
+        lines += ["", f"Preset '{summary['preset']}' is a reduced configuration: NOT comparable to the paper."]
+    return "\n".join(lines) + "\n"
+
+
+def stage_report(st: Stages, log: Log = print) -> dict:
+    from upq_jax.checkpoint import write_atomic
+    from upq_jax.paper import paper_value
+    from upq_jax.plots import plot_curves
+
+    summary, curves = summarize(st.out, st.task, st.preset)
+    write_json(st.out / "summary.json", summary)
+    text = format_table(summary)
+    write_atomic(st.out / "summary.md", text)
+    ref = {m: paper_value(st.task, m) for m in curves} if st.preset == "paper" else None
+    plot_curves(curves, st.out / "curves.png", f"{st.task} ({st.preset})", reference=ref)
+    log(text)
+    log(f"results: {st.out}")
+    return summary
+
+
+def run_all(st: Stages, upto: str = "report", ensemble: Path | None = None, log: Log = print) -> dict | None:
+    """Run the stages in order up to `upto` ("data", "pretrain", "finetune" or "report")."""
+    prepare_out(st)
+    dataset, info = stage_data(st, log)
+    if upto == "data":
+        return None
+    ens = ensemble if ensemble is not None else stage_pretrain(st, dataset, info, log)
+    if upto == "pretrain":
+        return None
+    stage_finetune(st, dataset, info, Path(ens), log)
+    if upto == "finetune":
+        return None
+    return stage_report(st, log)
