@@ -67,12 +67,15 @@ class DensityHParams:
 
 @struct.dataclass
 class DensityState:
+    """Density-ratio net parameters and their Adam state (leaves gain ``[R]`` across runs)."""
+
     params: dict
     opt_state: optax.OptState
     config: DensityConfig = struct.field(pytree_node=False)
 
 
 def init(key: jax.Array, config: DensityConfig) -> DensityState:
+    """A fresh net (w = 1 everywhere up to its small output-layer init) and Adam state."""
     params = config.net.init(
         key, jnp.zeros((1, config.obs_dim)), jnp.zeros((1, config.action_dim))
     )["params"]
@@ -160,4 +163,4 @@ def priorities(
     w = cfg.apply(state.params, obs, action) ** inv_t
     w_off = cfg.apply(state.params, offline_obs, offline_action) ** inv_t
     p = w / (jnp.mean(w_off) + hparams.eps)
-    return jax.lax.stop_gradient(jnp.clip(p, PRIORITY_MIN, PRIORITY_MAX))
+    return jnp.clip(p, PRIORITY_MIN, PRIORITY_MAX)

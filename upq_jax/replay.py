@@ -13,9 +13,10 @@ current members whenever one of them is written (never updated by adding deltas)
 stored sums are a deterministic function of the priorities and cannot drift however many
 rewrites happen. Sampling draws a block by the cumulative block sums with one uniform, then a
 member of that block by the cumulative sum of its members with an independent uniform. Each
-level's rounding error is relative to that level's total (a few float32 ulps, ~1e-7), so the
-probability of any index is p_i / sum(p) up to ~1e-7 of its block's mass and ~1e-7 of the
-total (about 1e-4 relative for a typical block at K = 256 and 1.25M entries).
+level's error (cumulative-sum rounding and the 2^-23 grid of float32 uniforms) is a few 1e-7
+of that level's total, so P(i) = p_i / sum(p) up to ~1e-7 of the total for the block and ~1e-7
+of the block's mass for the member. Measured at M + C = 1.25M, K = 256, priorities log-uniform
+in [1e-3, 1e3]: every block's probability within 7e-4 relative of exact (median 5e-5).
 
 Cost per call, for batch B, block size K and n_blocks = ceil((M + C) / K):
 `sample_prioritized` O(n_blocks + B K); `set_priorities` O(B K + B^2); `add` of k transitions
@@ -91,6 +92,7 @@ def init(
 
     New online transitions get priority ``M f / ((1 - f) steps_per_epoch)`` (f =
     init_online_fraction), so after one epoch of online data it holds fraction f of the mass.
+    block_size is K of the two-level priority layout (see the module docstring for costs).
     """
     m = _check_transitions(offline, "offline")
     if m < 1 or capacity < 1 or steps_per_epoch < 1 or block_size < 1:
@@ -122,7 +124,10 @@ def _refresh_blocks(priorities: jax.Array, block_sums: jax.Array, blocks: jax.Ar
 
 
 def add(state: ReplayState, transitions: Transition) -> ReplayState:
-    """Write `transitions` [k, ...] (k <= C) at the ring pointer, wrapping; priority = running max."""
+    """Write `transitions` [k, ...] (k <= C) at the ring pointer, wrapping around.
+
+    The written slots (new or overwritten) get priority `max_priority`.
+    """
     k = _check_transitions(transitions, "transitions")
     m, c, kb = state.n_offline, state.capacity, state.block_size
     if k > c:
@@ -138,8 +143,10 @@ def add(state: ReplayState, transitions: Transition) -> ReplayState:
         transitions,
     )
     n_blocks = state.priorities.shape[0]
-    flat = state.priorities.reshape(-1).at[m + slots].set(state.max_priority, unique_indices=True)
-    priorities = flat.reshape(n_blocks, kb)
+    flat_idx = m + slots
+    priorities = state.priorities.at[flat_idx // kb, flat_idx % kb].set(
+        state.max_priority, unique_indices=True
+    )
     # The writes are two contiguous runs, [m + ptr, ...) and (after a wrap) [m, ...); each spans
     # at most (k - 1) // kb + 2 blocks. Refreshing a block that was not written is harmless.
     span = jnp.arange((k - 1) // kb + 2, dtype=jnp.int32)
@@ -159,27 +166,33 @@ def set_priorities(state: ReplayState, indices: jax.Array, values: jax.Array) ->
 
     For repeated indices the last occurrence wins. Indices outside the filled space
     ``[0, M + count)`` are ignored. The running max for new online data becomes
-    ``max(max_priority, max(written values))``.
+    ``max(max_priority, max(values))`` over the valid indices, repeats included (as the
+    official code, which writes one index after another).
     """
     if indices.ndim != 1 or values.shape != indices.shape:
         raise ValueError(
-            f"indices and values must both be [B], got {tuple(indices.shape)}, {tuple(values.shape)}"
+            f"indices and values must both be [B], got {indices.shape}, {values.shape}"
         )
     idx = indices.astype(jnp.int32)
     vals = values.astype(jnp.float32)
     b = idx.shape[0]
     order = jnp.arange(b)
-    overwritten = jnp.any((idx[:, None] == idx[None, :]) & (order[:, None] < order[None, :]), axis=1)
-    write = ~overwritten & (idx >= 0) & (idx < state.n_offline + state.count)
+    overwritten = jnp.any(
+        (idx[:, None] == idx[None, :]) & (order[:, None] < order[None, :]), axis=1
+    )
+    valid = (idx >= 0) & (idx < state.n_offline + state.count)
+    write = valid & ~overwritten
     n_blocks, kb = state.priorities.shape
-    flat = state.priorities.reshape(-1).at[jnp.where(write, idx, n_blocks * kb)].set(vals, mode="drop")
-    priorities = flat.reshape(n_blocks, kb)
     blocks = jnp.clip(idx, 0, n_blocks * kb - 1) // kb
-    written_max = jnp.max(jnp.where(write, vals, -jnp.inf))
+    # 2-D scatter (a flat scatter plus reshape makes XLA copy the whole array every step).
+    priorities = state.priorities.at[jnp.where(write, blocks, n_blocks), idx % kb].set(
+        vals, mode="drop"
+    )
+    new_max = jnp.max(jnp.where(valid, vals, -jnp.inf), initial=-jnp.inf)
     return state.replace(
         priorities=priorities,
         block_sums=_refresh_blocks(priorities, state.block_sums, blocks),
-        max_priority=jnp.maximum(state.max_priority, written_max),
+        max_priority=jnp.maximum(state.max_priority, new_max),
     )
 
 
@@ -220,14 +233,18 @@ def sample_prioritized(
     return gather(state, indices), indices
 
 
-def sample_offline(state: ReplayState, key: jax.Array, batch_size: int) -> tuple[Transition, jax.Array]:
+def sample_offline(
+    state: ReplayState, key: jax.Array, batch_size: int
+) -> tuple[Transition, jax.Array]:
     """B offline transitions uniformly: (`Transition` [B], indices [B] in ``[0, M)``)."""
     indices = jax.random.randint(key, (batch_size,), 0, state.n_offline, dtype=jnp.int32)
     return jax.tree.map(lambda x: x[indices], state.offline), indices
 
 
-def sample_online(state: ReplayState, key: jax.Array, batch_size: int) -> tuple[Transition, jax.Array]:
-    """B filled ring transitions uniformly (needs count > 0): (`Transition` [B], indices [B] >= M)."""
+def sample_online(
+    state: ReplayState, key: jax.Array, batch_size: int
+) -> tuple[Transition, jax.Array]:
+    """B filled ring transitions uniformly (needs count > 0): (`Transition` [B], indices >= M)."""
     slots = jax.random.randint(key, (batch_size,), 0, state.count, dtype=jnp.int32)
     return jax.tree.map(lambda x: x[slots], state.online), state.n_offline + slots
 

@@ -1,0 +1,154 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from upq_jax import density
+from upq_jax.types import Transition
+
+
+def batch(obs, action) -> Transition:
+    b = obs.shape[0]
+    zeros = jnp.zeros((b,))
+    return Transition(obs, action, zeros, obs, zeros.astype(bool), zeros.astype(bool))
+
+
+def np_w(params, obs, action):
+    """DensityRatioNet forward pass in float64 numpy."""
+    x = np.concatenate([obs, action], -1).astype(np.float64)
+    names = sorted(params, key=lambda n: int(n.split("_")[-1]))
+    for n in names:
+        x = x @ np.asarray(params[n]["kernel"], np.float64) + np.asarray(
+            params[n]["bias"], np.float64
+        )
+        x = np.maximum(x, 0.0)  # hidden relus and the output relu
+    return x[..., 0]
+
+
+def test_loss_and_priorities_match_numpy():
+    cfg = density.DensityConfig(obs_dim=3, action_dim=2, hidden=(8, 8))
+    state = density.init(jax.random.key(0), cfg)
+    # spread the weights so w varies a lot (and hits exactly 0 for some inputs)
+    leaves, tree = jax.tree.flatten(state.params)
+    keys = jax.random.split(jax.random.key(1), len(leaves))
+    params = jax.tree.unflatten(
+        tree, [x + jax.random.normal(k, x.shape) for x, k in zip(leaves, keys, strict=True)]
+    )
+    state = state.replace(params=params)
+    rng = np.random.default_rng(0)
+    off_o, off_a = rng.normal(size=(64, 3)), rng.normal(size=(64, 2))
+    on_o, on_a = rng.normal(size=(48, 3)) + 1.0, rng.normal(size=(48, 2))
+    hp = density.DensityHParams.create(temperature=3.0, eps=1e-10)
+
+    w_off, w_on = np_w(params, off_o, off_a), np_w(params, on_o, on_a)
+    assert (w_off == 0).any() and (w_on > 0).sum() > 10  # exercises the relu and the low clip
+    eps = 1e-10
+    ref_loss = np.mean(-np.log(2 / (w_off + 1) + eps)) - np.mean(
+        np.log(2 * w_on / (w_on + 1) + eps)
+    )
+    f32 = lambda x: jnp.asarray(x, jnp.float32)
+    new, metrics = jax.jit(density.update)(
+        state, batch(f32(off_o), f32(off_a)), batch(f32(on_o), f32(on_a)), hp
+    )
+    assert float(metrics["loss"]) == pytest.approx(ref_loss, rel=1e-5)
+    assert float(metrics["w_offline_mean"]) == pytest.approx(w_off.mean(), rel=1e-5)
+    assert float(metrics["w_online_std"]) == pytest.approx(w_on.std(), rel=1e-5)
+    assert not np.allclose(
+        np.asarray(new.params["Dense_0"]["kernel"]), np.asarray(params["Dense_0"]["kernel"])
+    )
+
+    p = jax.jit(density.priorities)(state, f32(on_o), f32(on_a), f32(off_o), f32(off_a), hp)
+    ref_p = np.clip(w_on ** (1 / 3.0) / (np.mean(w_off ** (1 / 3.0)) + eps), 1e-3, 1e3)
+    np.testing.assert_allclose(np.asarray(p), ref_p, rtol=1e-5)
+    assert p.min() >= 1e-3 and p.max() <= 1e3
+
+
+def test_checks():
+    cfg = density.DensityConfig(obs_dim=3, action_dim=2, hidden=(8,))
+    state = density.init(jax.random.key(0), cfg)
+    hp = density.DensityHParams.create()
+    good = batch(jnp.zeros((4, 3)), jnp.zeros((4, 2)))
+    with pytest.raises(ValueError, match="obs dim 3"):
+        density.update(state, good, batch(jnp.zeros((4, 4)), jnp.zeros((4, 2))), hp)
+    with pytest.raises(ValueError, match="scalar"):
+        density.update(state, good, good, hp.replace(lr=jnp.ones(2)))
+    with pytest.raises(ValueError, match="obs_dim"):
+        density.DensityConfig(obs_dim=0, action_dim=2)
+
+
+def train(offline_fn, online_fn, steps=400, b=256):
+    """Train a small net on samples drawn by offline_fn / online_fn(key, b) -> (obs, action)."""
+    cfg = density.DensityConfig(obs_dim=1, action_dim=1, hidden=(64, 64))
+    hp = density.DensityHParams.create(lr=1e-3)
+
+    @jax.jit
+    def run(key):
+        def step(state, k):
+            k_off, k_on = jax.random.split(k)
+            return density.update(
+                state, batch(*offline_fn(k_off, b)), batch(*online_fn(k_on, b)), hp
+            )
+
+        k_init, k_steps = jax.random.split(key)
+        return jax.lax.scan(step, density.init(k_init, cfg), jax.random.split(k_steps, steps))
+
+    return run(jax.random.key(0)), hp
+
+
+def uniform_box(lo, hi):
+    """(obs, action) with obs ~ U[lo, hi], action ~ U[-1, 1]."""
+
+    def draw(key, b):
+        k_o, k_a = jax.random.split(key)
+        return jax.random.uniform(k_o, (b, 1), minval=lo, maxval=hi), jax.random.uniform(
+            k_a, (b, 1), minval=-1.0, maxval=1.0
+        )
+
+    return draw
+
+
+def test_same_distribution_gives_ratio_one():
+    data = uniform_box(-1.0, 1.0)
+    (state, metrics), hp = train(data, data)
+    obs, act = data(jax.random.key(9), 4096)
+    w = state.config.apply(state.params, obs, act)
+    assert float(jnp.mean(w)) == pytest.approx(1.0, abs=0.1)
+    assert float(metrics["loss"][-50:].mean()) == pytest.approx(0.0, abs=0.05)  # JS = 0 at w = 1
+    p = density.priorities(state, obs, act, *data(jax.random.key(10), 256), hp)
+    assert float(jnp.mean(p)) == pytest.approx(1.0, abs=0.1)
+
+
+def test_disjoint_regions_push_ratio_up_and_down():
+    # offline obs in [-1, 1], online [0, 2]: true ratio 0 on [-1, 0), 1 on [0, 1], inf on (1, 2]
+    offline, online = uniform_box(-1.0, 1.0), uniform_box(0.0, 2.0)
+    (state, _), hp = train(offline, online)
+    w_at = lambda lo, hi: float(
+        jnp.mean(state.config.apply(state.params, *uniform_box(lo, hi)(jax.random.key(3), 2048)))
+    )
+    assert w_at(1.2, 2.0) > 2.0  # online-only region
+    assert w_at(-1.0, -0.2) < 0.3  # offline-only region
+    assert 0.5 < w_at(0.2, 0.8) < 2.0  # shared region
+    on_p = density.priorities(
+        state, *online(jax.random.key(4), 256), *offline(jax.random.key(5), 256), hp
+    )
+    off_p = density.priorities(
+        state, *offline(jax.random.key(6), 256), *offline(jax.random.key(5), 256), hp
+    )
+    assert float(jnp.mean(on_p)) > float(jnp.mean(off_p))
+
+
+def test_vmap_over_runs():
+    cfg = density.DensityConfig(obs_dim=3, action_dim=2, hidden=(8,))
+    states = jax.vmap(lambda k: density.init(k, cfg))(jax.random.split(jax.random.key(0), 2))
+    hps = jax.tree.map(
+        lambda *x: jnp.stack(x), *[density.DensityHParams.create(lr=lr) for lr in (0.0, 1e-2)]
+    )
+    off = batch(jnp.ones((16, 3)), jnp.ones((16, 2)))
+    on = batch(-jnp.ones((16, 3)), jnp.ones((16, 2)))
+    new, metrics = jax.jit(jax.vmap(density.update, in_axes=(0, None, None, 0)))(
+        states, off, on, hps
+    )
+    assert metrics["loss"].shape == (2,)
+    for a, b in zip(jax.tree.leaves(new.params), jax.tree.leaves(states.params), strict=True):
+        np.testing.assert_array_equal(a[0], b[0])  # lr 0: unchanged
+        assert not np.array_equal(a[1], b[1])
