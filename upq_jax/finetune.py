@@ -151,7 +151,8 @@ def make_epoch_fn(env, loop: LoopConfig):
         (agent, dens, rep), sums = jax.lax.fori_loop(0, n_chunks, chunk, (inner, zeros))
         metrics = jax.tree.map(lambda s: s / n_chunks, sums)
         metrics.update(cmetrics)
-        metrics["online_mass_fraction"] = replay.online_mass_fraction(rep)
+        if loop.uses_density:
+            metrics["online_mass_fraction"] = replay.online_mass_fraction(rep)
         env_steps = state.env_steps + loop.env_steps * loop.num_envs
         new_state = state.replace(
             agent=agent, density=dens, replay=rep.replace(offline=None), env=env_state, key=key,

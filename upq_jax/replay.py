@@ -35,7 +35,7 @@ from flax import struct
 
 from upq_jax.types import Transition
 
-SampleMode = Literal["balanced", "uniform", "symmetric"]
+SampleMode = Literal["balanced", "uniform", "symmetric", "online"]
 
 
 @struct.dataclass
@@ -93,11 +93,12 @@ def init(
     New online transitions get priority ``M f / ((1 - f) steps_per_epoch)`` (f =
     init_online_fraction), so after one epoch of online data it holds fraction f of the mass.
     block_size is K of the two-level priority layout (see the module docstring for costs).
+    An empty offline part (M = 0) serves plain online training with mode "online".
     """
     m = _check_transitions(offline, "offline")
-    if m < 1 or capacity < 1 or steps_per_epoch < 1 or block_size < 1:
+    if capacity < 1 or steps_per_epoch < 1 or block_size < 1:
         raise ValueError(
-            f"need M, capacity, steps_per_epoch, block_size >= 1, got {m}, {capacity}, "
+            f"need capacity, steps_per_epoch, block_size >= 1, got {capacity}, "
             f"{steps_per_epoch}, {block_size}"
         )
     if not 0.0 < init_online_fraction < 1.0:
@@ -255,7 +256,8 @@ def sample(
     """A batch of B transitions and their concatenated indices [B] int32.
 
     mode (static): "balanced" prioritized (Off2OnRL); "uniform" over offline and filled online;
-    "symmetric" B // 2 offline and B - B // 2 online, each uniform (RLPD; needs count > 0).
+    "symmetric" B // 2 offline and B - B // 2 online, each uniform (RLPD; needs count > 0);
+    "online" uniform over the filled ring only (SAC from scratch; needs count > 0).
     """
     if mode == "balanced":
         return sample_prioritized(state, key, batch_size)
@@ -269,7 +271,9 @@ def sample(
         on, on_idx = sample_online(state, k_on, batch_size - batch_size // 2)
         batch = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), off, on)
         return batch, jnp.concatenate([off_idx, on_idx])
-    raise ValueError(f"mode must be 'balanced', 'uniform' or 'symmetric', got {mode!r}")
+    if mode == "online":
+        return sample_online(state, key, batch_size)
+    raise ValueError(f"mode must be 'balanced', 'uniform', 'symmetric' or 'online', got {mode!r}")
 
 
 def is_online(state: ReplayState, indices: jax.Array) -> jax.Array:
