@@ -96,8 +96,10 @@ def _flatten_steps(tr: Transition) -> Transition:
     return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), tr)
 
 
-def _collect(state: FinetuneState, env, loop: LoopConfig, key):
+def collect(state: FinetuneState, offline: Transition, env, loop: LoopConfig):
+    """`loop.env_steps` steps of the stochastic ensemble policy, then one insertion into the ring."""
     spec = state.agent.config.spec
+    key, k_collect = jax.random.split(state.key)
 
     def body(env_state, k):
         action, _ = sample_ensemble_action(spec.actor_apply, state.agent.actor, env_state.obs, k)
@@ -105,9 +107,12 @@ def _collect(state: FinetuneState, env, loop: LoopConfig, key):
         done = tr.terminated | tr.truncated
         return env_state, (tr, done, env_state.last_return)
 
-    env_state, (tr, done, last_ret) = jax.lax.scan(body, state.env, jax.random.split(key, loop.env_steps))
+    env_state, (tr, done, last_ret) = jax.lax.scan(body, state.env, jax.random.split(k_collect, loop.env_steps))
+    rep = replay.add(state.replay.replace(offline=offline), _flatten_steps(tr))
     stats = {"train_episodes": jnp.sum(done), "train_return_sum": jnp.sum(jnp.where(done, last_ret, 0.0))}
-    return env_state, _flatten_steps(tr), stats
+    new_state = state.replace(replay=rep.replace(offline=None), env=env_state, key=key,
+                              env_steps=state.env_steps + loop.env_steps * loop.num_envs)
+    return new_state, stats
 
 
 def _train_step(carry, key, hp: FinetuneHParams, loop: LoopConfig):
@@ -128,38 +133,47 @@ def _train_step(carry, key, hp: FinetuneHParams, loop: LoopConfig):
     return (agent, dens, rep), metrics
 
 
-def make_epoch_fn(env, loop: LoopConfig):
+def train(state: FinetuneState, hp: FinetuneHParams, offline: Transition, n_chunks, loop: LoopConfig):
+    """n_chunks (a traced int) x a `lax.scan` of `loop.updates` steps; metrics are means."""
+    key, k_train = jax.random.split(state.key)
+    rep = state.replay.replace(offline=offline)
+
+    def chunk(i, carry):
+        inner, sums = carry
+        keys = jax.random.split(jax.random.fold_in(k_train, i), loop.updates)
+        inner, m = jax.lax.scan(lambda c, k: _train_step(c, k, hp, loop), inner, keys)
+        return inner, jax.tree.map(lambda s, x: s + jnp.mean(x), sums, m)
+
+    inner = (state.agent, state.density, rep)
+    shapes = jax.eval_shape(lambda c, k: _train_step(c, k, hp, loop)[1], inner, k_train)
+    zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, jnp.float32), shapes)
+    (agent, dens, rep), sums = jax.lax.fori_loop(0, n_chunks, chunk, (inner, zeros))
+    metrics = jax.tree.map(lambda s: s / n_chunks, sums)
+    if loop.uses_density:
+        metrics["online_mass_fraction"] = replay.online_mass_fraction(rep)
+    new_state = state.replace(agent=agent, density=dens, replay=rep.replace(offline=None), key=key)
+    return new_state, metrics
+
+
+def make_epoch_fn(env, loop: LoopConfig, phase: str = "epoch"):
     """jitted ``(states [R], hparams [R], offline, n_chunks) -> (states, metrics [R])``.
 
-    n_chunks (a traced int) repeats the update scan: Off2OnRL's first epoch trains 10x longer.
+    phase "epoch" = collect then train (Off2OnRL's order); "collect" / "train" run one phase
+    (benchmarks). n_chunks repeats the update scan: Off2OnRL's first epoch trains 10x longer.
     """
 
     def epoch(state: FinetuneState, hp: FinetuneHParams, offline: Transition, n_chunks):
-        key, k_collect, k_train = jax.random.split(state.key, 3)
-        env_state, new, cmetrics = _collect(state, env, loop, k_collect)
-        rep = replay.add(state.replay.replace(offline=offline), new)
+        metrics = {}
+        if phase in ("epoch", "collect"):
+            state, stats = collect(state, offline, env, loop)
+            metrics.update(stats)
+        if phase in ("epoch", "train"):
+            state, m = train(state, hp, offline, n_chunks, loop)
+            metrics.update(m)
+        return state, metrics
 
-        def chunk(i, carry):
-            inner, sums = carry
-            keys = jax.random.split(jax.random.fold_in(k_train, i), loop.updates)
-            inner, m = jax.lax.scan(lambda c, k: _train_step(c, k, hp, loop), inner, keys)
-            return inner, jax.tree.map(lambda s, x: s + jnp.mean(x), sums, m)
-
-        inner = (state.agent, state.density, rep)
-        shapes = jax.eval_shape(lambda c, k: _train_step(c, k, hp, loop)[1], inner, k_train)
-        zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, jnp.float32), shapes)
-        (agent, dens, rep), sums = jax.lax.fori_loop(0, n_chunks, chunk, (inner, zeros))
-        metrics = jax.tree.map(lambda s: s / n_chunks, sums)
-        metrics.update(cmetrics)
-        if loop.uses_density:
-            metrics["online_mass_fraction"] = replay.online_mass_fraction(rep)
-        env_steps = state.env_steps + loop.env_steps * loop.num_envs
-        new_state = state.replace(
-            agent=agent, density=dens, replay=rep.replace(offline=None), env=env_state, key=key,
-            env_steps=env_steps,
-        )
-        return new_state, metrics
-
+    if phase not in ("epoch", "collect", "train"):
+        raise ValueError(f"phase must be 'epoch', 'collect' or 'train', got {phase!r}")
     return jax.jit(jax.vmap(epoch, in_axes=(0, 0, None, None)))
 
 
