@@ -49,3 +49,16 @@ def tanh_gaussian_logp(u, mu, std):
     """log density of a = tanh(u), u ~ N(mu, std^2): change of variables, summed over dims."""
     logn = -0.5 * ((u - mu) / std) ** 2 - np.log(std) - 0.5 * np.log(2 * np.pi)
     return (logn - np.log(1.0 - np.tanh(u) ** 2)).sum(-1)
+
+
+def arrays(tree):
+    """A pytree's leaves as numpy arrays (typed PRNG keys as their raw data)."""
+    import jax
+    import jax.numpy as jnp
+
+    def conv(x):
+        if jnp.issubdtype(x.dtype, jax.dtypes.prng_key):
+            x = jax.random.key_data(x)
+        return np.asarray(x)
+
+    return [conv(x) for x in jax.tree.leaves(tree)]

@@ -15,6 +15,7 @@ shared (unbatched) by every run, so a sweep holds one copy of it.
 from __future__ import annotations
 
 import dataclasses
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -155,6 +156,7 @@ def train(state: FinetuneState, hp: FinetuneHParams, offline: Transition, n_chun
     return new_state, metrics
 
 
+@functools.lru_cache(maxsize=32)
 def make_epoch_fn(env, loop: LoopConfig, phase: str = "epoch"):
     """jitted ``(states [R], hparams [R], offline, n_chunks) -> (states, metrics [R])``.
 
@@ -177,6 +179,7 @@ def make_epoch_fn(env, loop: LoopConfig, phase: str = "epoch"):
     return jax.jit(jax.vmap(epoch, in_axes=(0, 0, None, None)))
 
 
+@functools.lru_cache(maxsize=32)
 def make_eval_fn(env, num_episodes: int):
     """jitted ``(states [R], key) -> returns [R, E]`` of the deterministic ensemble policy tanh(mu_E)."""
 

@@ -1,0 +1,316 @@
+"""upq_jax.generate / upq_jax.policies: D4RL-style datasets from behaviour-policy files (CPU)."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from upq_jax import pytree
+from upq_jax.data import d4rl_filename, read_d4rl, to_transitions
+from upq_jax.distributions import tanh_gaussian_log_prob
+from upq_jax.envs import make_env
+from upq_jax.envs.spec import SPECS
+from upq_jax.generate import (
+    bench_generate,
+    build_dataset,
+    default_num_envs,
+    default_size,
+    describe,
+    effective_num_envs,
+    replay_boundaries,
+)
+from upq_jax.networks import AgentSpec
+from upq_jax.policies import (
+    POLICY_DIR_ENV,
+    PolicyNotFoundError,
+    file_sha256,
+    load_policy,
+    policy_path,
+    save_policy,
+)
+
+HIDDEN = (16, 16)
+SNAPSHOT_STEPS, FINAL_STEPS = [0, 100, 300], 600
+KEYS = {
+    "observations", "actions", "next_observations", "rewards", "terminals", "timeouts",
+    "infos/action_log_probs", "infos/qpos", "infos/qvel",
+}
+QUIET = {"progress": False, "log": lambda *_: None, "backend": "mujoco"}
+
+
+def _actor(spec, seed, log_std_bias):
+    """A small actor with a recognisable action spread (log_std output bias)."""
+    params = jax.tree.map(np.asarray, spec.init_actor(jax.random.key(seed)))
+    out = sorted(params["MLP_0"])[-1]
+    b = params["MLP_0"][out]["bias"].copy()
+    b[spec.action_dim :] = log_std_bias
+    params["MLP_0"][out]["bias"] = b
+    return params
+
+
+@pytest.fixture(scope="module")
+def policies(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("policies")
+    spec = AgentSpec(11, 3, HIDDEN)
+    save_policy(folder, "hopper", "medium", spec, _actor(spec, 1, -1.0),
+                {"env_steps": 1000, "eval_return": 1000.0})
+    save_policy(folder, "hopper", "expert", spec, _actor(spec, 2, -2.0),
+                {"env_steps": 5000, "eval_return": 3000.0})
+    snaps = pytree.stack([_actor(spec, 10 + k, -0.5 - 0.5 * k) for k in range(3)])
+    save_policy(folder, "hopper", "replay", spec, jax.tree.map(np.asarray, snaps),
+                {"snapshot_steps": SNAPSHOT_STEPS, "final_steps": FINAL_STEPS})
+    return folder
+
+
+@pytest.fixture(scope="module")
+def medium(policies, tmp_path_factory):
+    """hopper-medium, 2500 rows from 3 streams of 834 steps (the last one cut by 2)."""
+    path = tmp_path_factory.mktemp("medium") / "hopper_medium-v2.hdf5"
+    build_dataset("hopper-medium", path, size=2500, num_envs=3, policy_dir=policies, **QUIET)
+    rows, meta = read_d4rl(path)
+    return path, rows, meta
+
+
+def _episode_ends(rows):
+    return np.flatnonzero(rows["terminals"] | rows["timeouts"])
+
+
+# ----------------------------------------------------------------------------- policies
+def test_policy_file_roundtrip_float16(policies):
+    spec, params, meta = load_policy("hopper", "medium", policies)
+    assert spec == AgentSpec(11, 3, HIDDEN)
+    assert all(x.dtype == np.float32 for x in jax.tree.leaves(params))
+    want = _actor(spec, 1, -1.0)
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-4)
+        assert np.array_equal(a, b.astype(np.float16).astype(np.float32))
+    assert meta["dtype"] == "float16" and meta["level"] == "medium" and meta["env"] == "hopper"
+    assert (meta["obs_dim"], meta["action_dim"], meta["hidden"]) == (11, 3, list(HIDDEN))
+    assert meta["env_steps"] == 1000 and meta["eval_return"] == 1000.0
+    assert meta["sha256"] == file_sha256(policy_path("hopper", "medium", policies))
+    _, snaps, rmeta = load_policy("hopper", "medium-replay", policies)
+    assert jax.tree.leaves(snaps)[0].shape[0] == 3
+    assert rmeta["snapshot_steps"] == SNAPSHOT_STEPS and rmeta["final_steps"] == FINAL_STEPS
+    _, rparams, r = load_policy("hopper", "random")
+    assert r["hidden"] == [256, 256] and r["path"] == "" and len(r["sha256"]) == 64
+    assert r["sha256"] == load_policy("hopper", "random")[2]["sha256"]
+
+
+def test_save_policy_validates(tmp_path):
+    spec = AgentSpec(11, 3, HIDDEN)
+    params = spec.init_actor(jax.random.key(0))
+    with pytest.raises(ValueError, match="eval_return"):
+        save_policy(tmp_path, "hopper", "medium", spec, params, {"env_steps": 1})
+    with pytest.raises(ValueError, match="dims"):
+        save_policy(tmp_path, "walker2d", "medium", spec, params,
+                    {"env_steps": 1, "eval_return": 0})
+    stacked = pytree.stack([params, params])
+    with pytest.raises(ValueError, match="snapshot_steps"):
+        save_policy(tmp_path, "hopper", "replay", spec, stacked,
+                    {"snapshot_steps": [0, 5, 9], "final_steps": 10})
+    assert not list(tmp_path.iterdir())
+
+
+def test_missing_policy_is_one_clear_line(tmp_path, monkeypatch):
+    with pytest.raises(PolicyNotFoundError) as e:
+        load_policy("walker2d", "expert", tmp_path)
+    msg = str(e.value)
+    assert "\n" not in msg and str(tmp_path / "walker2d-expert.msgpack") in msg
+    assert "python experiments/train_behaviour.py --env walker2d" in msg
+    monkeypatch.setenv(POLICY_DIR_ENV, str(tmp_path))
+    with pytest.raises(PolicyNotFoundError, match="hopper-replay.msgpack"):
+        build_dataset("hopper-medium-replay", tmp_path / "x.hdf5", size=100, **QUIET)
+    assert not (tmp_path / "x.hdf5").exists()
+
+
+def test_policy_dir_env_var(policies, monkeypatch):
+    monkeypatch.setenv(POLICY_DIR_ENV, str(policies))
+    assert load_policy("hopper", "expert")[2]["path"] == str(policies / "hopper-expert.msgpack")
+
+
+# ----------------------------------------------------------------------------- datasets
+def test_shapes_dtypes_keys_and_metadata(medium, policies):
+    path, rows, meta = medium
+    assert set(rows) == KEYS
+    n = 2500
+    shapes = {"observations": (n, 11), "next_observations": (n, 11), "actions": (n, 3),
+              "rewards": (n,), "terminals": (n,), "timeouts": (n,), "infos/action_log_probs": (n,),
+              "infos/qpos": (n, 6), "infos/qvel": (n, 6)}
+    for k, shape in shapes.items():
+        assert rows[k].shape == shape, k
+        want = {"terminals": np.bool_, "timeouts": np.bool_, "infos/qpos": np.float64,
+                "infos/qvel": np.float64}.get(k, np.float32)
+        assert rows[k].dtype == want, k
+    assert np.abs(rows["actions"]).max() <= 1.0
+    assert not (rows["terminals"] & rows["timeouts"]).any()
+    assert meta["generator"] == "upq_jax" and meta["generator_version"] == "0.1.0"
+    assert meta["policy_level"] == "medium" and meta["policy_file"] == "hopper-medium.msgpack"
+    assert meta["policy_sha256"] == file_sha256(policies / "hopper-medium.msgpack")
+    assert (meta["env_name"], meta["backend"], meta["seed"]) == ("hopper", "mujoco", 0)
+    assert meta["size"] == n
+    assert (meta["num_envs"], meta["steps_per_env"]) == (3, 834)
+    # the observation is the env's function of the stored qpos/qvel
+    obs = SPECS["hopper"].obs(rows["infos/qpos"], rows["infos/qvel"], np).astype(np.float32)
+    np.testing.assert_array_equal(rows["observations"], obs)
+
+
+def test_env_major_layout_and_episodes_contiguous(medium):
+    _, rows, _ = medium
+    n, t = 2500, 834
+    ends = _episode_ends(rows)
+    # stream cuts (rows 833, 1667 and the trimmed last row 2499) end an episode
+    for cut in (t - 1, 2 * t - 1, n - 1):
+        assert rows["terminals"][cut] or rows["timeouts"][cut]
+    # no 1000-step episodes in 834-step streams: every time-out is a stream cut
+    assert set(np.flatnonzero(rows["timeouts"])) <= {t - 1, 2 * t - 1, n - 1}
+    # inside an episode each row's next observation is the following row's observation
+    inside = np.setdiff1d(np.arange(n - 1), ends)
+    nxt, obs = rows["next_observations"], rows["observations"]
+    np.testing.assert_array_equal(nxt[inside], obs[inside + 1])
+    # episodes restart from gymnasium's reset noise (|qpos - qpos0| <= 5e-3, |qvel| <= 5e-3)
+    starts = np.concatenate([[0], ends[:-1] + 1])
+    qpos0 = np.array([0.0, 1.25, 0.0, 0.0, 0.0, 0.0], np.float32)
+    assert np.abs(rows["infos/qpos"][starts] - qpos0).max() <= 5e-3 + 1e-6
+    assert np.abs(rows["infos/qvel"][starts]).max() <= 5e-3 + 1e-6
+    tr = to_transitions(rows, "generated")
+    assert len(tr["reward"]) == n - rows["timeouts"].sum()
+    assert tr["terminated"].sum() == rows["terminals"].sum() > 10
+
+
+def test_terminals_follow_hopper_health_rule(medium):
+    _, rows, _ = medium
+    spec = SPECS["hopper"]
+    ends = set(_episode_ends(rows).tolist())
+    nxt = np.array([i for i in range(len(rows["rewards"]) - 1) if i not in ends])
+    assert not spec.terminated(rows["infos/qpos"][nxt + 1], rows["infos/qvel"][nxt + 1], np).any()
+    term = np.flatnonzero(rows["terminals"])
+    z, angle = rows["next_observations"][term, 0], rows["next_observations"][term, 1]
+    big = np.abs(rows["next_observations"][term, 1:]).max(axis=1) >= 100  # (qvel is clipped at 10)
+    assert ((z <= 0.7) | (np.abs(angle) >= 0.2) | big).all()
+
+
+def _resimulate(env, rows, idx):
+    state = env.reset_to(rows["infos/qpos"][idx], rows["infos/qvel"][idx], jax.random.key(0))
+    _, tr = env.step(state, rows["actions"][idx])
+    return jax.device_get(tr)
+
+
+def test_rewards_and_next_obs_resimulate(medium):
+    _, rows, _ = medium
+    rng = np.random.default_rng(0)
+    term = np.flatnonzero(rows["terminals"])
+    some = rng.choice(len(rows["rewards"]), 60, replace=False)
+    idx = np.unique(np.concatenate([some, term[:20]]))
+    tr = _resimulate(make_env("hopper", "mujoco"), rows, idx)
+    np.testing.assert_allclose(tr.reward, rows["rewards"][idx], atol=1e-5, rtol=0)
+    np.testing.assert_allclose(tr.next_obs, rows["next_observations"][idx], atol=1e-5, rtol=0)
+    np.testing.assert_array_equal(tr.terminated, rows["terminals"][idx])
+
+
+def test_halfcheetah_time_limit_and_resimulation(tmp_path):
+    """One 1200-step stream: a 1000-step episode ending by time limit, then a cut one."""
+    path = tmp_path / "halfcheetah_random-v2.hdf5"
+    build_dataset("halfcheetah-random", path, size=1200, num_envs=1, **QUIET)
+    rows, meta = read_d4rl(path)
+    assert meta["policy_level"] == "random" and meta["algorithm"] == "random-init"
+    assert np.flatnonzero(rows["timeouts"]).tolist() == [999, 1199] and not rows["terminals"].any()
+    assert abs(rows["infos/qpos"][1000, 0]) <= 0.1 + 1e-6  # a fresh episode starts at row 1000
+    idx = np.arange(0, 1200, 37)
+    tr = _resimulate(make_env("halfcheetah", "mujoco"), rows, idx)
+    np.testing.assert_allclose(tr.reward, rows["rewards"][idx], atol=1e-5, rtol=0)
+    np.testing.assert_allclose(tr.next_obs, rows["next_observations"][idx], atol=1e-5, rtol=0)
+
+
+def test_deterministic_for_a_seed(policies, tmp_path):
+    def build(name, seed, chunk=None):
+        build_dataset("hopper-medium", tmp_path / name, size=600, num_envs=2, seed=seed,
+                      policy_dir=policies, chunk_steps=chunk, **QUIET)
+        return read_d4rl(tmp_path / name)[0]
+
+    a, b, c = build("a.hdf5", 0), build("b.hdf5", 0, chunk=70), build("c.hdf5", 1)
+    for k in KEYS:  # identical, also with another chunking of the scan
+        np.testing.assert_array_equal(a[k], b[k], err_msg=k)
+    assert not np.array_equal(a["observations"], c["observations"])
+    assert not np.array_equal(a["actions"], c["actions"])
+
+
+def test_medium_replay_follows_snapshot_schedule(policies, tmp_path):
+    path = tmp_path / "hopper_medium_replay-v2.hdf5"
+    build_dataset("hopper-medium-replay", path, size=1200, num_envs=4, policy_dir=policies, **QUIET)
+    rows, meta = read_d4rl(path)
+    # shares 100/600, 200/600, 300/600 of 1200 rows, in training order
+    assert list(meta["snapshot_counts"]) == [200, 400, 600]
+    assert list(meta["snapshot_steps"]) == SNAPSHOT_STEPS and meta["final_steps"] == FINAL_STEPS
+    assert meta["policy_level"] == "replay"
+    k = rows["infos/policy_index"]
+    assert np.bincount(k).tolist() == [200, 400, 600] and (np.diff(k) >= 0).all()
+    # each row's log-prob is that of its snapshot (stream 0 switches 0 -> 1 at row 200)
+    spec, snaps, _ = load_policy("hopper", "replay", policies)
+    a = rows["actions"]
+    ok = np.abs(a).max(axis=1) < 0.99  # atanh is well conditioned there
+    logps = []
+    for j in range(3):
+        mu, log_std = spec.actor_apply(pytree.index(snaps, j), jnp.asarray(rows["observations"]))
+        logps.append(np.asarray(tanh_gaussian_log_prob(jnp.asarray(a), mu, jnp.exp(log_std))))
+    logps = np.stack(logps, 1)
+    stored = rows["infos/action_log_probs"]
+    np.testing.assert_allclose(logps[np.arange(len(k)), k][ok], stored[ok], atol=2e-3)
+    assert (np.abs(logps - stored[:, None]).argmin(axis=1)[ok] == k[ok]).mean() > 0.99
+    assert ok.mean() > 0.5
+    d = describe(path)
+    assert d["transitions"] == 1200 and d["kind"] == "medium-replay"
+
+
+def test_replay_boundaries():
+    assert replay_boundaries([0, 100, 300], 600, 1200).tolist() == [0, 200, 600, 1200]
+    # the lead's script takes the last snapshot at the medium point: it generates nothing
+    assert replay_boundaries([0, 10, 20], 20, 100).tolist() == [0, 50, 100, 100]
+    assert default_size("hopper", "medium-replay") == 402_000
+    assert default_size("walker2d", "medium-expert") == 2_000_000
+    assert default_num_envs(1_000_000) == 1000 and default_num_envs(202_000) == 202
+    assert default_num_envs(500) == 1
+    assert effective_num_envs(10, 8) == 5 and effective_num_envs(2500, 3) == 3
+
+
+def test_medium_expert_is_medium_then_expert(policies, tmp_path):
+    logs = []
+    path = tmp_path / "hopper_medium_expert-v2.hdf5"
+    kw = {**QUIET, "log": logs.append}
+    build_dataset("hopper-medium-expert", path, size=500, num_envs=2, policy_dir=policies, **kw)
+    me, meta = read_d4rl(path)
+    m, _ = read_d4rl(tmp_path / d4rl_filename("hopper", "medium"))
+    x, _ = read_d4rl(tmp_path / d4rl_filename("hopper", "expert"))
+    for k in KEYS:
+        np.testing.assert_array_equal(me[k], np.concatenate([m[k], x[k]]), err_msg=k)
+    assert (meta["n_medium"], meta["n_expert"], meta["size"]) == (500, 500, 1000)
+    assert meta["policy_level"] == "medium+expert"
+    # the parts equal stand-alone builds, so a second build reuses them
+    build_dataset("hopper-medium", tmp_path / "solo.hdf5", size=500, num_envs=2,
+                  policy_dir=policies, **QUIET)
+    solo = read_d4rl(tmp_path / "solo.hdf5")[0]
+    np.testing.assert_array_equal(solo["observations"], m["observations"])
+    logs.clear()
+    build_dataset("hopper-medium-expert", path, size=500, num_envs=2, policy_dir=policies, **kw)
+    assert sum("reusing" in s for s in logs) == 2
+    np.testing.assert_array_equal(read_d4rl(path)[0]["actions"], me["actions"])
+    # a part made with other settings is left alone and rebuilt in memory
+    before = (tmp_path / d4rl_filename("hopper", "medium")).read_bytes()
+    logs.clear()
+    build_dataset("hopper-medium-expert", path, size=300, num_envs=2, policy_dir=policies, **kw)
+    assert (tmp_path / d4rl_filename("hopper", "medium")).read_bytes() == before
+    assert read_d4rl(path)[1]["size"] == 600 and sum("other settings" in s for s in logs) == 2
+
+
+def test_describe_and_bench(medium, policies):
+    path, rows, _ = medium
+    d = describe(path)
+    assert d["transitions"] == 2500 and d["env_name"] == "hopper" and d["kind"] == "medium"
+    assert d["episodes"] == len(_episode_ends(rows))
+    assert np.isclose(d["return_mean"] * d["episodes"], rows["rewards"].astype(np.float64).sum())
+    assert d["score_mean"] is not None and d["metadata"]["policy_level"] == "medium"
+    recs = bench_generate(["medium"], ["hopper"], size=200, backend="mujoco", num_envs=2,
+                          policy_dir=policies)
+    assert len(recs) == 1 and recs[0]["transitions"] == 200 and recs[0]["transitions_per_s"] > 0
+    assert recs[0]["stand_in"] is False and recs[0]["kind"] == "medium"

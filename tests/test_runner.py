@@ -1,0 +1,53 @@
+"""The epoch loop: resume gives the same result as an uninterrupted run; NaN stops with a clear message."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from upq_jax import runner
+from upq_jax.checkpoint import Checkpointer, load_params, read_jsonl, save_params, write_atomic
+
+
+def _toy_loop(tmp_path, n_epochs, poison_at=None):
+    def epoch_fn(state, e):
+        k = jax.random.fold_in(jax.random.key(0), e)
+        w = state["w"] + jax.random.normal(k, state["w"].shape)
+        loss = float(jnp.sum(w**2)) if e != poison_at else float("nan")
+        return {"w": w, "key": jax.random.split(state["key"])[0]}, {"loss": np.float32(loss)}
+
+    return runner.EpochLoop(name="toy", n_epochs=n_epochs, steps_per_epoch=10, epoch_fn=epoch_fn,
+                            eval_fn=lambda s, e: {"eval": float(s["w"].sum())}, eval_every=2,
+                            checkpointer=Checkpointer(tmp_path / "ckpt"), ckpt_every=1,
+                            metrics_path=tmp_path / "m.jsonl", progress=False)
+
+
+def _init():
+    return {"w": jnp.zeros(3), "key": jax.random.key(5)}
+
+
+def test_resume_matches_uninterrupted(tmp_path):
+    full, rows_full = runner.run(_toy_loop(tmp_path / "a", 4), _init())
+    runner.run(_toy_loop(tmp_path / "b", 2), _init())
+    resumed, rows = runner.run(_toy_loop(tmp_path / "b", 4), _init(), resume=True)
+    np.testing.assert_array_equal(full["w"], resumed["w"])
+    np.testing.assert_array_equal(jax.random.key_data(full["key"]), jax.random.key_data(resumed["key"]))
+    assert [r["epoch"] for r in read_jsonl(tmp_path / "b" / "m.jsonl")] == [1, 2, 3, 4]
+    assert [r["loss"] for r in rows] == pytest.approx([r["loss"] for r in rows_full])
+
+
+def test_nan_stops_with_step_and_checkpoint(tmp_path):
+    with pytest.raises(runner.TrainingDiverged, match=r"non-finite loss in epoch 3 \(update steps 21-30\); last checkpoint: .*ckpt/2"):
+        runner.run(_toy_loop(tmp_path, 5, poison_at=2), _init())
+
+
+def test_params_file_round_trip_and_errors(tmp_path):
+    params = {"a": {"k": np.arange(6, dtype=np.float32).reshape(2, 3)}, "b": np.float32(2.0)}
+    save_params(tmp_path / "p.msgpack", params, {"x": 1})
+    back, meta = load_params(tmp_path / "p.msgpack")
+    np.testing.assert_array_equal(back["a"]["k"], params["a"]["k"]) and meta == {"x": 1}
+    with pytest.raises(FileNotFoundError, match="no such parameter file"):
+        load_params(tmp_path / "missing.msgpack")
+    write_atomic(tmp_path / "bad.msgpack", b"\x00garbage")
+    with pytest.raises(ValueError, match="not a valid upq_jax parameter file"):
+        load_params(tmp_path / "bad.msgpack")
