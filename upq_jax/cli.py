@@ -92,13 +92,13 @@ def _pipeline(cmd: str, argv: list[str]) -> int:
 class DataArgs:
     """Resolve (or generate) datasets and print their statistics."""
 
-    tasks: tuple[str, ...] = ()
+    tasks: tyro.conf.Positional[tuple[str, ...]] = ()
     """tasks to build, e.g. hopper-medium walker2d-medium-replay"""
     all: bool = False
     """all 12 paper tasks (and the expert datasets they need)"""
     size: int | None = None
     """transitions per generated dataset (default: D4RL's sizes)"""
-    backend: C.Backend = "mjx"
+    backend: C.Backend = "mujoco"
     seed: int = 0
     json_out: Path | None = None
     """also write the statistics as JSON here"""
@@ -130,7 +130,7 @@ def _data(argv: list[str]) -> int:
 class BenchArgs:
     """Run benchmarks and write their JSON records."""
 
-    what: Literal["update", "env", "pretrain", "finetune", "data", "all"] = "all"
+    what: tyro.conf.Positional[Literal["update", "env", "pretrain", "finetune", "data", "all"]] = "all"
     out: Path = Path("bench.json")
     small: bool = False
     """small sizes (for a CPU smoke run; figures then say so)"""

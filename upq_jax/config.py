@@ -26,8 +26,8 @@ class DataConfig:
     """an HDF5 file in D4RL layout; default: D4RL folder, Minari, then the generated cache"""
     size: int | None = None
     """transitions to generate when no dataset exists (default: D4RL's size for the task)"""
-    backend: Backend = "mjx"
-    """environment backend for generation"""
+    backend: Backend = "mujoco"
+    """environment backend for generation (C MuJoCo: exact, and fastest on the CPU cores it threads over)"""
     seed: int = 0
 
 
@@ -52,7 +52,7 @@ class PretrainConfig:
     eval_every: int = 50
     eval_episodes: int = 10
     ckpt_every: int = 50
-    backend: Backend = "mjx"
+    backend: Backend = "mujoco"
     """environment backend for evaluation"""
     seed: int = 0
 

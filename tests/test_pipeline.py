@@ -1,0 +1,122 @@
+"""End to end through the CLI (preset `test`): results folder, caching, resume, user errors."""
+
+import json
+
+import numpy as np
+import pytest
+
+from upq_jax import cli
+from upq_jax import pretrain as P
+from upq_jax.data import write_d4rl
+
+
+@pytest.fixture(scope="module")
+def hopper_file(tmp_path_factory):
+    """A small D4RL-layout hopper file (random data; speed and plumbing only)."""
+    rng = np.random.default_rng(0)
+    n = 3000
+    obs = rng.normal(size=(n, 11)).astype(np.float32)
+    term = np.zeros(n, bool)
+    term[::97] = True
+    timeouts = np.zeros(n, bool)
+    timeouts[499::500] = True
+    timeouts &= ~term
+    path = tmp_path_factory.mktemp("d4rl") / "hopper_medium-v2.hdf5"
+    write_d4rl(path, {"observations": obs, "actions": rng.uniform(-1, 1, (n, 3)).astype(np.float32),
+                      "next_observations": np.roll(obs, -1, 0), "rewards": rng.normal(size=n).astype(np.float32),
+                      "terminals": term, "timeouts": timeouts})
+    return path
+
+
+def run(args, capsys=None):
+    rc = cli.main(args)
+    out = capsys.readouterr() if capsys else None
+    return rc, out
+
+
+def test_run_end_to_end_then_cached(tmp_path, hopper_file, capsys):
+    out = tmp_path / "res"
+    args = ["run", "--task", "hopper-medium", "--preset", "test", "--out", str(out),
+            "--data.dataset", str(hopper_file), "--no-progress"]
+    rc, cap = run(args, capsys)
+    assert rc == 0, cap.err
+    rows = [json.loads(x) for x in (out / "finetune" / "metrics.jsonl").read_text().splitlines()]
+    assert rows and rows[0]["epoch"] == 0 and "return" in rows[-1] and len(rows[-1]["return"]) == 2
+    assert (out / "curves.png").stat().st_size > 1000
+    summary = json.loads((out / "summary.json").read_text())
+    assert {r["method"] for r in summary["table"]} == {"CQL", "UPQ b=0.01", "Off2OnRL"}
+    assert "NOT comparable" in (out / "summary.md").read_text()
+    assert json.loads((out / "dataset.json").read_text())["source"] == "path"
+    rc, cap = run(args, capsys)
+    assert rc == 0 and "[pretrain] done already" in cap.out and "[finetune] done already" in cap.out
+
+
+def test_interrupted_pretrain_resumes_to_same_parameters(tmp_path, hopper_file, monkeypatch, capsys):
+    base = ["pretrain", "--task", "hopper-medium", "--preset", "test", "--data.dataset", str(hopper_file),
+            "--no-progress", "--pretrain.epochs", "3"]
+    assert run(base + ["--out", str(tmp_path / "a")])[0] == 0
+    real = P.make_epoch_fn
+
+    def flaky(*a, **k):
+        fn, calls = real(*a, **k), []
+
+        def wrapped(*args):
+            calls.append(1)
+            if len(calls) == 3:
+                raise KeyboardInterrupt  # the machine went away during epoch 3
+            return fn(*args)
+
+        return wrapped
+
+    monkeypatch.setattr(P, "make_epoch_fn", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        cli.main(base + ["--out", str(tmp_path / "b")])
+    monkeypatch.setattr(P, "make_epoch_fn", real)
+    rc, cap = run(base + ["--out", str(tmp_path / "b")], capsys)
+    assert rc == 0 and "resuming" in cap.out
+    _, pa, _ = P.load_ensemble(tmp_path / "a" / "pretrain" / "ensemble.msgpack")
+    _, pb, _ = P.load_ensemble(tmp_path / "b" / "pretrain" / "ensemble.msgpack")
+    for x, y in zip(__import__("jax").tree.leaves(pa), __import__("jax").tree.leaves(pb), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["run", "--task", "hopper-mediocre"], "unknown task 'hopper-mediocre'; valid names"),
+        (["run", "--task", "hopper"], "names an environment but no dataset"),
+        (["run", "--preset", "huge"], "unknown preset 'huge'; valid presets: paper, quick, test"),
+        (["run", "--device", "gpu", "--preset", "test"], "--device gpu was requested but JAX sees only cpu"),
+        (["frobnicate"], "unknown command 'frobnicate'"),
+        (["data"], "name at least one task"),
+    ],
+)
+def test_user_errors_are_one_line(args, message, capsys):
+    rc, cap = run(args, capsys)
+    assert rc == 2
+    err = cap.err.strip()
+    assert message in err and len(err.splitlines()) == 1
+
+
+def test_missing_and_corrupt_dataset_files(tmp_path, capsys):
+    rc, cap = run(["run", "--preset", "test", "--task", "hopper-medium", "--out", str(tmp_path / "r"),
+                   "--data.dataset", str(tmp_path / "nope.hdf5")], capsys)
+    assert rc == 2 and "nope.hdf5" in cap.err and len(cap.err.strip().splitlines()) == 1
+    bad = tmp_path / "bad.hdf5"
+    bad.write_bytes(b"not hdf5 at all")
+    rc, cap = run(["run", "--preset", "test", "--task", "hopper-medium", "--out", str(tmp_path / "r2"),
+                   "--data.dataset", str(bad)], capsys)
+    assert rc == 2 and "bad.hdf5" in cap.err
+
+
+def test_results_folder_guards(tmp_path, hopper_file, capsys):
+    out = tmp_path / "res"
+    out.mkdir()
+    (out / "config.json").write_text(json.dumps({"task": "walker2d-medium", "preset": "paper"}))
+    rc, cap = run(["run", "--task", "hopper-medium", "--preset", "test", "--out", str(out),
+                   "--data.dataset", str(hopper_file)], capsys)
+    assert rc == 2 and "holds results of task=walker2d-medium" in cap.err
+    blocker = tmp_path / "a_file"
+    blocker.write_text("")  # a folder cannot be made inside a file (holds even for root)
+    rc, cap = run(["run", "--task", "hopper-medium", "--preset", "test", "--out", str(blocker / "x")], capsys)
+    assert rc == 2 and "not writable" in cap.err and len(cap.err.strip().splitlines()) == 1

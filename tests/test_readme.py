@@ -1,0 +1,12 @@
+"""The README's API example runs as written."""
+
+import re
+from pathlib import Path
+
+
+def test_readme_api_example_runs(capsys):
+    text = (Path(__file__).parents[1] / "README.md").read_text()
+    section = text.split("## Using the jitted pieces from your own JAX code", 1)[1]
+    code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
+    exec(compile(code, "README.md", "exec"), {})
+    assert capsys.readouterr().out.strip() == "(4,)"
