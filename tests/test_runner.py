@@ -37,7 +37,8 @@ def test_resume_matches_uninterrupted(tmp_path):
 
 
 def test_nan_stops_with_step_and_checkpoint(tmp_path):
-    with pytest.raises(runner.TrainingDiverged, match=r"non-finite loss in epoch 3 \(update steps 21-30\); last checkpoint: .*ckpt/2"):
+    msg = r"non-finite loss in epoch 3 \(update steps 21-30\); last checkpoint: .*ckpt/2"
+    with pytest.raises(runner.TrainingDiverged, match=msg):
         runner.run(_toy_loop(tmp_path, 5, poison_at=2), _init())
 
 

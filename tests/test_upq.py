@@ -51,7 +51,7 @@ def test_target_and_uncertainty_match_numpy(mode, beta):
     state = perturbed_state(mode)
     batch = make_batch(jax.random.key(3))
     # a' ~ pi_E(s') drawn by hand in numpy from the members' heads (Eq. 2), with its log-density.
-    mus, log_stds = zip(*[npref.actor(npref.member(state.actor, i), batch.next_obs) for i in range(N)])
+    mus, log_stds = zip(*[npref.actor(npref.member(state.actor, i), batch.next_obs) for i in range(N)], strict=False)
     mu_e, std_e = npref.mixture_moments(np.stack(mus), np.exp(np.stack(log_stds)))
     u_pre = mu_e + std_e * np.random.default_rng(0).normal(size=mu_e.shape)
     a_next, logp = np.tanh(u_pre), npref.tanh_gaussian_logp(u_pre, mu_e, std_e)
@@ -75,7 +75,8 @@ def test_beta_zero_member_target_is_off2onrl():
     alpha = float(np.exp(state.log_alpha))
     for i in range(N):
         qt = npref.twin_q(npref.member(state.target_critic, i), batch.next_obs, a_next)
-        ref = np.asarray(batch.reward) + (1 - np.asarray(batch.terminated)) * 0.99 * (np.minimum(qt[0], qt[1]) - alpha * np.asarray(logp))
+        not_done = 1 - np.asarray(batch.terminated)
+        ref = np.asarray(batch.reward) + not_done * 0.99 * (np.minimum(qt[0], qt[1]) - alpha * np.asarray(logp))
         np.testing.assert_allclose(y[i], ref, rtol=1e-4, atol=1e-4)
 
 
@@ -128,7 +129,8 @@ def test_repeated_updates_reduce_critic_loss():
 def test_single_member_is_plain_sac():
     cfg = upq.UPQConfig(SPEC, 1)
     state = upq.init(jax.random.key(0), cfg)
-    _, m = jax.jit(upq.update)(state, make_batch(jax.random.key(1)), jax.random.key(2), upq.UPQHParams.create(3, beta=1.0))
+    hp = upq.UPQHParams.create(3, beta=1.0)
+    _, m = jax.jit(upq.update)(state, make_batch(jax.random.key(1)), jax.random.key(2), hp)
     assert float(m["u_mean"]) == 0.0
 
 

@@ -22,7 +22,7 @@ from flax import struct
 
 from upq_jax.distributions import tanh_gaussian_log_prob, tanh_gaussian_sample
 from upq_jax.networks import AgentSpec
-from upq_jax.optim import adam_init, adam_step, soft_update
+from upq_jax.optim import actor_critic_step, adam_init, adam_step
 from upq_jax.types import Transition
 from upq_jax.upq import check_batch, check_scalar_hparams
 
@@ -204,13 +204,7 @@ def update(
 
     (_, (td, penalty, gap, q_data)), critic_grads = jax.value_and_grad(critic_loss_fn, has_aux=True)(state.critic)
     (actor_loss, logp), actor_grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(state.actor)
-    logp = jax.lax.stop_gradient(logp)
-    alpha_grad = jax.grad(lambda la: -jnp.mean(la * (logp + hparams.target_entropy)))(state.log_alpha)
-
-    critic, critic_opt = adam_step(state.critic, critic_grads, state.critic_opt, hparams.critic_lr)
-    actor, actor_opt = adam_step(state.actor, actor_grads, state.actor_opt, hparams.actor_lr)
-    log_alpha, alpha_opt = adam_step(state.log_alpha, alpha_grad, state.alpha_opt, hparams.alpha_lr)
-    log_alpha_prime, alpha_prime_opt = state.log_alpha_prime, state.alpha_prime_opt
+    new_state = actor_critic_step(state, critic_grads, actor_grads, logp, hparams)
     if cfg.with_lagrange:
         gap_c = jax.lax.stop_gradient(hparams.min_q_weight * gap - hparams.lagrange_threshold)
         ap_grad = jax.grad(
@@ -219,19 +213,7 @@ def update(
         log_alpha_prime, alpha_prime_opt = adam_step(
             state.log_alpha_prime, ap_grad, state.alpha_prime_opt, hparams.alpha_prime_lr
         )
-
-    new_state = state.replace(
-        actor=actor,
-        critic=critic,
-        target_critic=soft_update(state.target_critic, critic, hparams.tau),
-        log_alpha=log_alpha,
-        log_alpha_prime=log_alpha_prime,
-        actor_opt=actor_opt,
-        critic_opt=critic_opt,
-        alpha_opt=alpha_opt,
-        alpha_prime_opt=alpha_prime_opt,
-        step=state.step + 1,
-    )
+        new_state = new_state.replace(log_alpha_prime=log_alpha_prime, alpha_prime_opt=alpha_prime_opt)
     metrics = {
         "critic_loss": td / 2.0,
         "cql_penalty": jnp.sum(penalty),
@@ -241,6 +223,6 @@ def update(
         "alpha_prime": alpha_prime,
         "q_data": jnp.mean(q_data),
         "q_random": jnp.mean(_q_many(spec, state.critic, batch.obs, rand_a)),
-        "entropy": -jnp.mean(logp),
+        "entropy": -jnp.mean(jax.lax.stop_gradient(logp)),
     }
     return new_state, metrics

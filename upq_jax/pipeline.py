@@ -66,7 +66,9 @@ def _check_writable(path: Path) -> None:
         probe.write_text("")
         probe.unlink()
     except OSError as e:
-        raise ResultsFolderError(f"results folder {path} is not writable ({e.strerror}); choose another with --out") from None
+        raise ResultsFolderError(
+            f"results folder {path} is not writable ({e.strerror}); choose another with --out"
+        ) from None
 
 
 def prepare_out(st: Stages) -> Path:
@@ -253,7 +255,7 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
         m = {k: np.asarray(v) for k, v in m.items()}
         ep = m.pop("train_episodes")
         total = m.pop("train_return_sum")  # mean return of the episodes that ended this epoch
-        m["train_return"] = np.array([t / k if k else None for t, k in zip(total, ep)], dtype=object)
+        m["train_return"] = np.array([t / k if k else None for t, k in zip(total, ep, strict=False)], dtype=object)
         m["train_episodes"] = ep
         m["env_steps"] = np.asarray(states.env_steps)
         return states, m

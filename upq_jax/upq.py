@@ -36,7 +36,7 @@ from upq_jax.ensemble import (
     uncertainty,
 )
 from upq_jax.networks import AgentSpec
-from upq_jax.optim import adam_init, adam_step, soft_update
+from upq_jax.optim import actor_critic_step, adam_init
 from upq_jax.types import Transition
 
 TargetMode = Literal["member", "ensemble"]
@@ -240,31 +240,14 @@ def update(
         state.critic
     )
     (actor_loss, logp), actor_grads = jax.value_and_grad(actor_loss_fn, has_aux=True)(state.actor)
-    logp = jax.lax.stop_gradient(logp)
-    alpha_grad = jax.grad(lambda la: -jnp.mean(la * (logp + hparams.target_entropy)))(state.log_alpha)
-
-    critic, critic_opt = adam_step(state.critic, critic_grads, state.critic_opt, hparams.critic_lr)
-    actor, actor_opt = adam_step(state.actor, actor_grads, state.actor_opt, hparams.actor_lr)
-    log_alpha, alpha_opt = adam_step(state.log_alpha, alpha_grad, state.alpha_opt, hparams.alpha_lr)
-    target_critic = soft_update(state.target_critic, critic, hparams.tau)
-
-    new_state = state.replace(
-        actor=actor,
-        critic=critic,
-        target_critic=target_critic,
-        log_alpha=log_alpha,
-        actor_opt=actor_opt,
-        critic_opt=critic_opt,
-        alpha_opt=alpha_opt,
-        step=state.step + 1,
-    )
+    new_state = actor_critic_step(state, critic_grads, actor_grads, logp, hparams)
     metrics = {
         "critic_loss": critic_mse,
         "actor_loss": actor_loss,
         "alpha": alpha,
         "q_mean": jnp.mean(ensemble_q(member_q(q_data))),
         "u_mean": jnp.mean(u_next),
-        "entropy": -jnp.mean(logp),
+        "entropy": -jnp.mean(jax.lax.stop_gradient(logp)),
         "target_mean": jnp.mean(y),
     }
     return new_state, metrics
