@@ -26,7 +26,7 @@ _INTEGRATION = mujoco.mjtState.mjSTATE_INTEGRATION
 
 @struct.dataclass
 class MujocoPhysics:
-    """rows [B, nstate, 2] uint32 (float64 bits, little-endian) · qpos [B, nq] · qvel [B, nv] f32."""
+    """rows [B, nstate, 2] uint32 (float64 bits, LE) · qpos [B, nq] / qvel [B, nv] f32."""
 
     rows: jax.Array
     qpos: jax.Array
@@ -34,7 +34,7 @@ class MujocoPhysics:
 
 
 def f32_to_f64_bits(x: jax.Array) -> jax.Array:
-    """Exact float32 -> float64 conversion done with integer ops: [...] -> uint32 [..., 2] (lo, hi)."""
+    """Exact float32 -> float64 with integer ops: [...] -> uint32 [..., 2] (lo, hi words)."""
     b = jax.lax.bitcast_convert_type(jnp.asarray(x, jnp.float32), jnp.uint32)
     sign = b & jnp.uint32(0x80000000)
     exp = (b >> 23) & jnp.uint32(0xFF)
@@ -97,12 +97,8 @@ class MujocoBackend:
         """qpos [B, nq], qvel [B, nv] (host float64 kept exact) -> physics at gymnasium's reset."""
         b = np.shape(qpos)[0]
         rows = jnp.broadcast_to(jnp.asarray(self._row0), (b, self.nstate, 2))
-        rows = rows.at[:, self._qpos_off : self._qpos_off + self.nq].set(
-            _f64_bits(qpos, (b, self.nq))
-        )
-        rows = rows.at[:, self._qvel_off : self._qvel_off + self.nv].set(
-            _f64_bits(qvel, (b, self.nv))
-        )
+        rows = rows.at[:, self._qpos_off : self._qpos_off + self.nq].set(_f64_bits(qpos, (b, self.nq)))
+        rows = rows.at[:, self._qvel_off : self._qvel_off + self.nv].set(_f64_bits(qvel, (b, self.nv)))
         return MujocoPhysics(
             rows=rows,
             qpos=jnp.asarray(qpos, jnp.float32),
@@ -160,8 +156,9 @@ class MujocoBackend:
         n = math.prod(lead)
         rows = rows_to_f64(np.reshape(rows, (n, self.nstate, 2)))
         action = np.asarray(action, np.float32).reshape(n, self.nu)
-        qs, vs = slice(self._qpos_off, self._qpos_off + self.nq), slice(
-            self._qvel_off, self._qvel_off + self.nv
+        qs, vs = (
+            slice(self._qpos_off, self._qpos_off + self.nq),
+            slice(self._qvel_off, self._qvel_off + self.nv),
         )
         batch, lock = self._batch(n)
         with lock:

@@ -21,7 +21,7 @@ _VALID = ENV_NAMES + tuple(f"{e}-{k}" for e in ENV_NAMES for k in DATASET_KINDS)
 
 
 def parse_task(name: str) -> tuple[str, str | None]:
-    """'walker2d_medium_replay-v2' -> ('walker2d', 'medium-replay'); 'Hopper-v3' -> ('hopper', None).
+    """'walker2d_medium_replay-v2' -> ('walker2d', 'medium-replay'); 'Hopper' -> ('hopper', None).
 
     Case-insensitive; '_' may stand for '-'; a trailing '-vN' is ignored. Unknown -> ValueError.
     """
@@ -32,13 +32,10 @@ def parse_task(name: str) -> tuple[str, str | None]:
             return env, None
         if s.startswith(env + "-") and s[len(env) + 1 :] in DATASET_KINDS:
             return env, s[len(env) + 1 :]
-    raise ValueError(
-        f"unknown task {name!r}; valid names (optional '-v2' suffix, '_' for '-'): "
-        + ", ".join(_VALID)
-    )
+    raise ValueError(f"unknown task {name!r}; valid names (optional '-v2' suffix, '_' for '-'): " + ", ".join(_VALID))
 
 
 def normalized_score(env_name: str, returns):
-    """D4RL normalised score 100 * (R - random) / (expert - random); float, numpy or jax `returns`."""
+    """D4RL score 100 * (R - random) / (expert - random); `returns` float, numpy or jax."""
     lo, hi = REF_SCORES[parse_task(env_name)[0]]
     return 100.0 * (returns - lo) / (hi - lo)

@@ -14,7 +14,6 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import mujoco
-import numpy as np
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,7 +40,7 @@ class EnvSpec:
         return xp.concatenate([qpos[..., 1:], qvel], axis=-1)
 
     def reward(self, x_before, x_after, action, dt: float, xp=jnp):
-        """x_before, x_after [...], action [..., A] -> reward [...] (gymnasium's operation order)."""
+        """x_before, x_after [...], action [..., A] -> reward [...] (gymnasium's op order)."""
         x_velocity = (x_after - x_before) / dt
         ctrl_cost = self.ctrl_cost_weight * xp.sum(xp.square(action), axis=-1)
         return (self.forward_reward_weight * x_velocity + self.healthy_reward) - ctrl_cost
@@ -123,12 +122,7 @@ def xml_path(spec: EnvSpec) -> Path:
     return Path(gm.__file__).parent / "assets" / spec.xml
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def load_model(name: str) -> mujoco.MjModel:
-    """A fresh-per-name C MjModel from gymnasium's XML (treat as read-only; copy to edit)."""
+    """The C MjModel of gymnasium's XML, cached per name (shared: copy it before editing)."""
     return mujoco.MjModel.from_xml_path(str(xml_path(SPECS[name])))
-
-
-def qpos0(name: str) -> np.ndarray:
-    """gymnasium's `init_qpos` [nq] (the model's qpos0)."""
-    return load_model(name).qpos0.copy()

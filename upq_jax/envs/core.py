@@ -1,0 +1,162 @@
+"""`Env` (pure, jittable reset/step with auto-reset) and `EnvState`, over either backend."""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from upq_jax.envs.registry import parse_task
+from upq_jax.types import Transition
+
+BACKENDS = ("mjx", "mujoco")
+
+
+@struct.dataclass
+class EnvState:
+    """A batch of B running episodes.
+
+    physics: backend pytree [B, ...] · obs [B, O] f32 · t [B] i32 (steps into the episode) ·
+    key [B] per-env PRNG keys (resets) · episode_return [B] f32 / episode_length [B] i32 of the
+    running episode · last_return [B] f32 / last_length [B] i32 of the latest finished episode
+    (0 before any) · num_episodes [B] i32 finished so far.
+    """
+
+    physics: Any
+    obs: jax.Array
+    t: jax.Array
+    key: jax.Array
+    episode_return: jax.Array
+    episode_length: jax.Array
+    last_return: jax.Array
+    last_length: jax.Array
+    num_episodes: jax.Array
+
+
+def _split(keys):
+    """Per-env keys [B] -> (next keys [B], subkeys [B])."""
+    ks = jax.vmap(jax.random.split)(keys)
+    return ks[:, 0], ks[:, 1]
+
+
+@dataclasses.dataclass(frozen=True)
+class Env:
+    """Gym-exact Hopper/Walker2d/HalfCheetah (v3 = gymnasium v4); actions in [-1, 1]^A.
+
+    All methods are pure and work under jit, vmap (extra leading axes) and lax.scan.
+    """
+
+    name: str
+    backend: str
+    obs_dim: int
+    action_dim: int
+    nq: int
+    nv: int
+    dt: float
+    impl: Any = dataclasses.field(repr=False)
+    max_episode_steps: int = 1000
+
+    @property
+    def spec(self):
+        return self.impl.spec
+
+    def _sample_init(self, keys):
+        return jax.vmap(lambda k: self.spec.sample_init(k, self.impl.qpos0, self.nv))(keys)
+
+    def _initial(self, physics, keys) -> EnvState:
+        qpos, qvel = self.impl.qpos_qvel(physics)
+        b = qpos.shape[0]
+        zi, zf = jnp.zeros((b,), jnp.int32), jnp.zeros((b,), jnp.float32)
+        return EnvState(physics, self.spec.obs(qpos, qvel), zi, keys, zf, zi, zf, zi, zi)
+
+    def reset(self, key, num_envs: int) -> EnvState:
+        """key -> state of num_envs fresh episodes (gymnasium's reset noise)."""
+        keys, sub = _split(jax.random.split(key, num_envs))
+        qpos, qvel = self._sample_init(sub)
+        return self._initial(self.impl.init(qpos, qvel), keys)
+
+    def reset_to(self, qpos, qvel, key) -> EnvState:
+        """Episodes starting exactly at qpos [B, nq], qvel [B, nv] (the mujoco backend keeps host
+        float64 numpy input bit-exact outside jit); key seeds later auto-resets."""
+        physics = self.impl.init(qpos, qvel)
+        return self._initial(physics, jax.random.split(key, jnp.shape(qpos)[0]))
+
+    def step(self, state: EnvState, action) -> tuple[EnvState, Transition]:
+        """action [B, A] -> (state, Transition [B]) with auto-reset.
+
+        The Transition holds the true next_obs; terminated = unhealthy, truncated = time limit
+        and not terminated. Finished envs restart from fresh noise drawn from state.key.
+        """
+        action = jnp.asarray(action, jnp.float32)
+        physics, qpos, qvel, reward, terminated = self.impl.step(state.physics, action)
+        next_obs = self.spec.obs(qpos, qvel)
+        t = state.t + 1
+        truncated = (t >= self.max_episode_steps) & ~terminated
+        done = terminated | truncated
+        ep_return = state.episode_return + reward
+        ep_length = state.episode_length + 1
+
+        keys, sub = _split(state.key)
+        q0, v0 = self._sample_init(sub)
+        physics = self.impl.reset_where(done, physics, q0, v0)
+        fresh_q, fresh_v = self.impl.qpos_qvel(physics)
+        obs = jnp.where(done[:, None], self.spec.obs(fresh_q, fresh_v), next_obs)
+
+        zero = lambda x: jnp.where(done, jnp.zeros_like(x), x)  # noqa: E731
+        new_state = EnvState(
+            physics=physics,
+            obs=obs,
+            t=zero(t),
+            key=keys,
+            episode_return=zero(ep_return),
+            episode_length=zero(ep_length),
+            last_return=jnp.where(done, ep_return, state.last_return),
+            last_length=jnp.where(done, ep_length, state.last_length),
+            num_episodes=state.num_episodes + done.astype(jnp.int32),
+        )
+        transition = Transition(
+            obs=state.obs,
+            action=action,
+            reward=reward,
+            next_obs=next_obs,
+            terminated=terminated,
+            truncated=truncated,
+        )
+        return new_state, transition
+
+    def qpos_qvel(self, state: EnvState):
+        """-> (qpos [B, nq], qvel [B, nv]) float32 behind state.obs."""
+        return self.impl.qpos_qvel(state.physics)
+
+
+@functools.cache
+def _make(env_name: str, backend: str, max_episode_steps: int, options: tuple) -> Env:
+    if backend == "mjx":
+        from upq_jax.envs.mjx_backend import MjxBackend as cls
+    else:
+        from upq_jax.envs.mujoco_backend import MujocoBackend as cls
+    impl = cls(env_name, **dict(options))
+    return Env(
+        name=env_name,
+        backend=backend,
+        obs_dim=impl.nq - 1 + impl.nv,
+        action_dim=impl.nu,
+        nq=impl.nq,
+        nv=impl.nv,
+        dt=impl.dt,
+        impl=impl,
+        max_episode_steps=max_episode_steps,
+    )
+
+
+def make_env(name: str, backend: str = "mjx", *, max_episode_steps: int = 1000, **options) -> Env:
+    """name: env or task name (see `parse_task`); backend 'mjx' (options: iterations,
+    ls_iterations) or 'mujoco' (options: nthread). Equal arguments give the same Env object."""
+    env_name, _ = parse_task(name)
+    if backend not in BACKENDS:
+        raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
+    return _make(env_name, backend, int(max_episode_steps), tuple(sorted(options.items())))

@@ -1,0 +1,102 @@
+"""Pure-JAX backend: MJX (`mujoco.mjx`) on gymnasium's XMLs, vmapped over the batch, float32."""
+
+from __future__ import annotations
+
+import contextlib
+import copy
+import io
+
+import jax
+import jax.numpy as jnp
+
+from upq_jax.envs.spec import SPECS, load_model
+
+with contextlib.redirect_stdout(io.StringIO()):  # mjx prints a note when warp is absent
+    from mujoco import mjx
+
+# Solver defaults (XML: Newton, 100 iterations, 50 line-search): the fewest Newton iterations
+# that match the XML solver's accuracy against gymnasium on CPU (hopper and halfcheetah fail
+# with 3, walker2d with 4); line-search 2 measured the same as 4.
+SOLVER_DEFAULTS = {
+    "hopper": (4, 4),
+    "walker2d": (5, 4),
+    "halfcheetah": (4, 4),
+}
+
+# On CPU, jaxlib 0.10's batched LAPACK kernels (MJX's Cholesky factorisations and solves) split
+# a batch over the intra-op thread pool once it holds >= 2e5 flops (a 9x9 Cholesky: 824
+# matrices) and block until it is done, which deadlocks a small pool when independent
+# factorisations run at once (seen on 2 cores at batch 990). Chunks of this many envs stay
+# below the split; vmapping `step` over extra run axes multiplies the batch again, so there set
+# XLA_FLAGS=--xla_cpu_multi_thread_eigen=false before JAX starts.
+CPU_CHUNK = 128
+
+
+def _chunked_vmap(f, chunk: int, *xs):
+    """vmap(f)(*xs) over the leading axis [B], in sequential chunks (B padded with its last row)."""
+    b = jax.tree.leaves(xs)[0].shape[0]
+    n = -(-b // chunk)
+
+    def split(x):
+        x = jnp.concatenate([x, jnp.repeat(x[-1:], n * chunk - b, axis=0)])
+        return x.reshape((n, chunk) + x.shape[1:])
+
+    ys = jax.lax.map(lambda c: jax.vmap(f)(*c), jax.tree.map(split, xs))
+    return jax.tree.map(lambda y: y.reshape((n * chunk,) + y.shape[2:])[:b], ys)
+
+
+class MjxBackend:
+    """MJX stepping; `iterations` / `ls_iterations` override the solver (None: SOLVER_DEFAULTS)."""
+
+    name = "mjx"
+
+    def __init__(self, env_name: str, iterations: int | None = None, ls_iterations: int | None = None):
+        self.spec = SPECS[env_name]
+        m = copy.copy(load_model(env_name))
+        it, ls = SOLVER_DEFAULTS[env_name]
+        m.opt.iterations = it if iterations is None else iterations
+        m.opt.ls_iterations = ls if ls_iterations is None else ls_iterations
+        self.iterations, self.ls_iterations = int(m.opt.iterations), int(m.opt.ls_iterations)
+        self.nq, self.nv, self.nu = m.nq, m.nv, m.nu
+        self.dt = m.opt.timestep * self.spec.frame_skip
+        self.model = mjx.put_model(m)
+        self._data0 = mjx.make_data(self.model)
+        self.qpos0 = jnp.asarray(m.qpos0, jnp.float32)
+
+    def init(self, qpos, qvel) -> mjx.Data:
+        """qpos [B, nq], qvel [B, nv] -> batched mjx.Data at gymnasium's reset (zero warm start)."""
+        b = jnp.shape(qpos)[0]
+        data = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), self._data0)
+        return data.replace(qpos=jnp.asarray(qpos, jnp.float32), qvel=jnp.asarray(qvel, jnp.float32))
+
+    def reset_where(self, done, data: mjx.Data, qpos, qvel) -> mjx.Data:
+        """Envs with done [B] restart from qpos [B, nq], qvel [B, nv]; derived fields are
+        recomputed by the next step, so only the integration state is replaced."""
+        d0 = self._data0
+        sel = lambda new, old: jnp.where(done.reshape(done.shape + (1,) * (old.ndim - 1)), new, old)  # noqa: E731
+        return data.replace(
+            time=sel(d0.time, data.time),
+            qpos=sel(qpos, data.qpos),
+            qvel=sel(qvel, data.qvel),
+            act=sel(d0.act, data.act),
+            qacc_warmstart=sel(d0.qacc_warmstart, data.qacc_warmstart),
+        )
+
+    def step(self, data: mjx.Data, action):
+        """action [B, A] -> (data, qpos [B, nq], qvel [B, nv], reward [B], terminated [B])."""
+        model, n = self.model, self.spec.frame_skip
+
+        def one(d, a):
+            d = d.replace(ctrl=a)
+            return jax.lax.fori_loop(0, n, lambda _, d: mjx.step(model, d), d)
+
+        if jax.default_backend() == "cpu" and action.shape[0] > CPU_CHUNK:
+            new = _chunked_vmap(one, CPU_CHUNK, data, action)
+        else:
+            new = jax.vmap(one)(data, action)
+        reward = self.spec.reward(data.qpos[:, 0], new.qpos[:, 0], action, self.dt)
+        terminated = self.spec.terminated(new.qpos, new.qvel)
+        return new, new.qpos, new.qvel, reward, terminated
+
+    def qpos_qvel(self, data: mjx.Data):
+        return data.qpos, data.qvel
