@@ -26,17 +26,20 @@ from upq_jax.paper import METHODS, paper_value
 from upq_jax.plots import plot_panels
 
 
-def collect(results: Path, preset: str, tasks: list[str]) -> tuple[list[dict], dict]:
+def collect(results: Path, preset: str, tasks: list[str], device: str | None = None) -> tuple[list[dict], dict]:
     rows, panels = [], {}
     for task in tasks:
         out = results / task / preset
         if not (out / "finetune" / "stage.json").exists():
             print(f"[table1] {task}: no results in {out}; skipped", file=sys.stderr)
             continue
-        summary, curves = P.summarize(out, task, preset)
+        P.report(out, task, preset, device, log=lambda _: None)  # refresh the folder's own summary
+        summary, curves = P.summarize(out, task, preset, device)
         for r in summary["table"]:
             rows.append({"task": task, "method": r["method"], "return_mean": round(r["return_mean"], 1),
                          "return_std": round(r["return_std"], 1), "n": r["n"], "score": round(r["score"], 1),
+                         "last5_mean": round(r["last5_mean"], 1) if "last5_mean" in r else None,
+                         "comparable": summary["comparable"],
                          "paper": r.get("paper"), "env_steps": summary["env_steps"], "device": summary["device"],
                          "dataset_source": (summary.get("dataset") or {}).get("source")})
         ref = {m: paper_value(task, m) for m in curves} if preset == "paper" else None
@@ -61,6 +64,9 @@ def to_markdown(rows: list[dict], preset: str) -> str:
     devices = sorted({r["device"] for r in rows})
     steps = sorted({r["env_steps"] for r in rows})
     lines += ["", f"Device(s): {', '.join(devices)}; online env steps: {', '.join(map(str, steps))}."]
+    if not all(r["comparable"] for r in rows):
+        lines += ["", "Some runs use a reduced configuration (see each folder's summary.md): NOT comparable "
+                  "to the paper."]
     return "\n".join(lines) + "\n"
 
 
@@ -72,6 +78,7 @@ def main(argv=None):
     p.add_argument("--results", type=Path, default=Path("results"), help="where task folders live")
     p.add_argument("--out", type=Path, default=Path("experiments/results"))
     p.add_argument("--collect-only", action="store_true")
+    p.add_argument("--device-name", default=None, help="device to name where a folder does not record it")
     p.add_argument("extra", nargs=argparse.REMAINDER, help="more `run` options after --")
     a = p.parse_args(argv)
     if not a.collect_only:
@@ -80,7 +87,7 @@ def main(argv=None):
                     "--out", str(a.results / task / a.preset)] + [x for x in a.extra if x != "--"]
             if cli.main(args) != 0:
                 return 2
-    rows, panels = collect(a.results, a.preset, a.tasks)
+    rows, panels = collect(a.results, a.preset, a.tasks, a.device_name)
     if not rows:
         print("[table1] nothing to tabulate", file=sys.stderr)
         return 2

@@ -274,7 +274,8 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
         postfix=lambda r: {"return": f"{np.nanmean(r['return']):.0f}"} if "return" in r else {},
     )
     states, rows = runner.run(loop, states, resume=True)
-    write_json(d / "done.json", {"fingerprint": fp, "runs": runs})
+    write_json(d / "done.json", {"fingerprint": fp, "runs": runs, "device": jax.devices()[0].device_kind,
+                                 "wall_s": rows[-1]["wall_s"] if rows else 0.0})
     return d
 
 
@@ -284,11 +285,34 @@ def _file_stamp(path: Path) -> str:
 
 
 # ----------------------------------------------------------------------------- report
-def summarize(out: Path, task: str, preset: str) -> tuple[dict, dict]:
-    """Final table of a finished (or partial) results folder: ours beside the paper's Table 1."""
+_NOT_TRAINING = {"eval_every", "ckpt_every", "backend"}  # fields that leave the learning unchanged
+
+
+def overrides(out: Path, preset: str) -> dict[str, object]:
+    """Settings in ``out/config.json`` that differ from the preset's defaults ("stage.field": value)."""
+    cfg_path = out / "config.json"
+    if not cfg_path.exists() or preset not in C.PRESETS:
+        return {}
+    have = json.loads(cfg_path.read_text())
+    diff = {}
+    for section, default in zip(("data", "pretrain", "finetune"), C.preset(preset), strict=True):
+        for key, value in C.to_dict(default).items():
+            got = have.get(section, {}).get(key, value)
+            if got != value and key not in _NOT_TRAINING:
+                diff[f"{section}.{key}"] = got
+    return diff
+
+
+def summarize(out: Path, task: str, preset: str, device: str | None = None) -> tuple[dict, dict]:
+    """Final table of a finished (or partial) results folder: ours beside the paper's Table 1.
+
+    `return_mean` is the last evaluation (mean over seeds), `last5_mean` the mean of each run's
+    last five evaluations (less noisy); `comparable` is True only for the unmodified paper preset.
+    """
     from upq_jax.paper import paper_value
 
     env_name = parse_task(task)[0]
+    changed = overrides(out, preset)
     runs = json.loads((out / "finetune" / "stage.json").read_text())["runs"]
     rows = [r for r in read_jsonl(out / "finetune" / "metrics.jsonl") if "return" in r]
     if not rows:
@@ -312,42 +336,61 @@ def summarize(out: Path, task: str, preset: str) -> tuple[dict, dict]:
         curves[method] = (steps, returns[:, idx].T)
         table.append({"method": method, "beta": beta, "return_mean": float(final.mean()),
                       "return_std": float(final.std()), "n": len(idx),
+                      "last5_mean": float(returns[-5:, idx].mean()),
                       "score": float(normalized_score(env_name, final.mean())),
                       "initial_return": float(returns[0, idx].mean()),
                       "paper": paper_value(task, method), "note": f"after {int(steps[-1])} env steps"})
-    summary = {"task": task, "preset": preset, "device": jax.devices()[0].device_kind,
-               "env_steps": int(steps[-1]), "table": table,
+    done = out / "finetune" / "done.json"
+    if device is None:  # where the fine-tuning ran (recorded when it finished), else this process's
+        device = json.loads(done.read_text()).get("device") if done.exists() else None
+    summary = {"task": task, "preset": preset, "overrides": changed,
+               "comparable": preset == "paper" and not changed,
+               "device": device or jax.devices()[0].device_kind, "env_steps": int(steps[-1]), "table": table,
                "dataset": json.loads((out / "dataset.json").read_text()) if (out / "dataset.json").exists() else None}
     return summary, curves
 
 
+def preset_label(summary: dict) -> str:
+    return summary["preset"] + (" (modified)" if summary.get("overrides") else "")
+
+
 def format_table(summary: dict) -> str:
-    lines = [f"{summary['task']} (preset {summary['preset']}, {summary['env_steps']} online env steps, "
+    lines = [f"{summary['task']} (preset {preset_label(summary)}, {summary['env_steps']} online env steps, "
              f"{summary['device']})", "",
-             "| method | return (ours) | normalised | paper (Table 1) | note |", "|---|---|---|---|---|"]
+             "| method | final return (ours) | mean of last 5 evals | normalised | paper (Table 1) | note |",
+             "|---|---|---|---|---|---|"]
     for r in summary["table"]:
         paper = "-" if r.get("paper") is None else f"{r['paper']:.1f}"
-        lines.append(f"| {r['method']} | {r['return_mean']:.1f} +- {r['return_std']:.1f} (n={r['n']}) | "
+        last5 = f"{r['last5_mean']:.1f}" if "last5_mean" in r else "-"
+        lines.append(f"| {r['method']} | {r['return_mean']:.1f} +- {r['return_std']:.1f} (n={r['n']}) | {last5} | "
                      f"{r['score']:.1f} | {paper} | {r.get('note', '')} |")
-    if summary["preset"] != "paper":
-        lines += ["", f"Preset '{summary['preset']}' is a reduced configuration: NOT comparable to the paper."]
+    if summary.get("overrides"):
+        changed = ", ".join(f"{k}={v}" for k, v in summary["overrides"].items())
+        lines += ["", f"Changed from the preset: {changed}."]
+    if not summary.get("comparable", summary["preset"] == "paper"):
+        lines += ["", "This is a reduced configuration: NOT comparable to the paper."]
     return "\n".join(lines) + "\n"
 
 
-def stage_report(st: Stages, log: Log = print) -> dict:
+def report(out: Path, task: str, preset: str, device: str | None = None, log: Log = print) -> dict:
+    """Write summary.json, summary.md and curves.png of a results folder from its metrics."""
     from upq_jax.checkpoint import write_atomic
     from upq_jax.paper import paper_value
     from upq_jax.plots import plot_curves
 
-    summary, curves = summarize(st.out, st.task, st.preset)
-    write_json(st.out / "summary.json", summary)
+    summary, curves = summarize(out, task, preset, device)
+    write_json(out / "summary.json", summary)
     text = format_table(summary)
-    write_atomic(st.out / "summary.md", text)
-    ref = {m: paper_value(st.task, m) for m in curves} if st.preset == "paper" else None
-    plot_curves(curves, st.out / "curves.png", f"{st.task} ({st.preset})", reference=ref)
+    write_atomic(out / "summary.md", text)
+    ref = {m: paper_value(task, m) for m in curves} if preset == "paper" else None
+    plot_curves(curves, out / "curves.png", f"{task} ({preset_label(summary)})", reference=ref)
     log(text)
-    log(f"results: {st.out}")
+    log(f"results: {out}")
     return summary
+
+
+def stage_report(st: Stages, log: Log = print) -> dict:
+    return report(st.out, st.task, st.preset, log=log)
 
 
 def run_all(st: Stages, upto: str = "report", ensemble: Path | None = None, log: Log = print) -> dict | None:
