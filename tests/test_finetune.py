@@ -78,8 +78,10 @@ def test_resume_equals_uninterrupted(tmp_path):
             st, m = epoch_jit(st, hps, OFF, 2 if e == 0 else 1)
             return st, {k: np.asarray(v) for k, v in m.items()}
 
-        return runner.EpochLoop("ft", n, LOOP.updates, epoch,
-                                lambda st, e: {"return": np.asarray(evaluate(st, jax.random.key(e))).mean(1)},
+        def ev(st, e):
+            return {"return": np.asarray(evaluate(st, jax.random.split(jax.random.key(e), 2))).mean(1)}
+
+        return runner.EpochLoop("ft", n, LOOP.updates, epoch, ev,
                                 eval_every=1, eval_initial=True, checkpointer=Checkpointer(folder),
                                 ckpt_every=1, progress=False)
 
@@ -93,5 +95,5 @@ def test_resume_equals_uninterrupted(tmp_path):
 
 def test_eval_returns_shape():
     st = F.init_runs(jax.random.split(jax.random.key(4), 2), AGENT, OFF, ENV, LOOP, capacity=100)
-    ret = F.make_eval_fn(ENV, 3)(st, jax.random.key(0))
+    ret = F.make_eval_fn(ENV, 3)(st, jax.random.split(jax.random.key(0), 2))
     assert ret.shape == (2, 3) and np.all(np.isfinite(np.asarray(ret)))

@@ -160,9 +160,9 @@ def bench_finetune(runs: tuple[int, ...] = (1, 16), env_name: str = "hopper", ba
             states = states_after
         ev = F.make_eval_fn(env, eval_episodes)
         t0 = time.perf_counter()
-        jax.block_until_ready(ev(states, jax.random.key(3)))
+        jax.block_until_ready(ev(states, jax.random.split(jax.random.key(3), r)))
         rec["compile_eval_s"] = time.perf_counter() - t0
-        rec["eval_s"], _ = time_fn(lambda: ev(states, jax.random.key(4)), repeats)
+        rec["eval_s"], _ = time_fn(lambda: ev(states, jax.random.split(jax.random.key(4), r)), repeats)
         rec["projected_run_minutes"] = epochs * (rec["epoch_s"] + rec["eval_s"]) / 60
         rec.update(device_info())
         records.append(rec)

@@ -24,6 +24,7 @@ from flax import struct
 from upq_jax import density, replay, upq
 from upq_jax.ensemble import deterministic_ensemble_action, sample_ensemble_action
 from upq_jax.evaluate import episode_returns
+from upq_jax.sharding import shard_runs
 from upq_jax.types import Transition
 
 
@@ -157,11 +158,12 @@ def train(state: FinetuneState, hp: FinetuneHParams, offline: Transition, n_chun
 
 
 @functools.lru_cache(maxsize=32)
-def make_epoch_fn(env, loop: LoopConfig, phase: str = "epoch"):
+def make_epoch_fn(env, loop: LoopConfig, phase: str = "epoch", mesh=None):
     """jitted ``(states [R], hparams [R], offline, n_chunks) -> (states, metrics [R])``.
 
     phase "epoch" = collect then train (Off2OnRL's order); "collect" / "train" run one phase
     (benchmarks). n_chunks repeats the update scan: Off2OnRL's first epoch trains 10x longer.
+    With a `mesh` (see `upq_jax.sharding`) the runs are split over its devices.
     """
 
     def epoch(state: FinetuneState, hp: FinetuneHParams, offline: Transition, n_chunks):
@@ -176,20 +178,24 @@ def make_epoch_fn(env, loop: LoopConfig, phase: str = "epoch"):
 
     if phase not in ("epoch", "collect", "train"):
         raise ValueError(f"phase must be 'epoch', 'collect' or 'train', got {phase!r}")
-    return jax.jit(jax.vmap(epoch, in_axes=(0, 0, None, None)))
+    fn = jax.vmap(epoch, in_axes=(0, 0, None, None))
+    if mesh is not None:
+        fn = shard_runs(fn, mesh, (True, True, False, False), n_out=2)
+    return jax.jit(fn)
 
 
 @functools.lru_cache(maxsize=32)
-def make_eval_fn(env, num_episodes: int):
-    """jitted ``(states [R], key) -> returns [R, E]`` of the deterministic ensemble policy tanh(mu_E)."""
+def make_eval_fn(env, num_episodes: int, mesh=None):
+    """jitted ``(states [R], keys [R]) -> returns [R, E]`` of the deterministic ensemble policy tanh(mu_E)."""
 
-    def evaluate(states: FinetuneState, key):
+    def evaluate(states: FinetuneState, keys):
         spec = states.agent.config.spec
         act = lambda actor, obs: deterministic_ensemble_action(spec.actor_apply, actor, obs)
-        r = states.key.shape[0]
         ret, _ = jax.vmap(episode_returns, in_axes=(None, None, 0, 0, None))(
-            env, act, states.agent.actor, jax.random.split(key, r), num_episodes
+            env, act, states.agent.actor, keys, num_episodes
         )
         return ret
 
+    if mesh is not None:
+        evaluate = shard_runs(evaluate, mesh, (True, True), n_out=1)
     return jax.jit(evaluate)

@@ -33,6 +33,7 @@ from upq_jax.data import Dataset, DatasetInfo, resolve_dataset
 from upq_jax.envs import make_env, normalized_score, parse_task
 from upq_jax.networks import AgentSpec
 from upq_jax.paper import method_name
+from upq_jax.sharding import default_mesh
 
 Log = Callable[[str], None]
 
@@ -172,7 +173,7 @@ def stage_pretrain(st: Stages, dataset: Dataset, info: DatasetInfo, log: Log = p
     key = jax.random.key(cfg.seed)
     k_init, k_train, k_eval = jax.random.split(key, 3)
     states = pretrain.init_agents(k_init, ccfg, cfg.n_agents)
-    epoch_fn = pretrain.make_epoch_fn(cfg.steps_per_epoch, cfg.batch_size)
+    epoch_fn = pretrain.make_epoch_fn(cfg.steps_per_epoch, cfg.batch_size, mesh=default_mesh(cfg.n_agents))
     eval_fn = pretrain.make_eval_fn(env, cfg.eval_episodes)
     env_name = parse_task(st.task)[0]
     log(f"[pretrain] {cfg.n_agents} CQL agents x {cfg.epochs} epochs x {cfg.steps_per_epoch} updates "
@@ -243,11 +244,14 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
         ) for r in runs
     ])
     write_json(d / "stage.json", {"fingerprint": fp, "runs": runs})
-    epoch_fn = F.make_epoch_fn(env, loop_cfg)
-    eval_fn = F.make_eval_fn(env, cfg.eval_episodes)
+    mesh = default_mesh(len(runs))
+    epoch_fn = F.make_epoch_fn(env, loop_cfg, mesh=mesh)
+    eval_fn = F.make_eval_fn(env, cfg.eval_episodes, mesh=mesh)
     env_name = parse_task(st.task)[0]
-    log(f"[finetune] {len(runs)} runs (betas {list(cfg.betas)} x {cfg.seeds} seeds) x {cfg.epochs} epochs "
-        f"of {cfg.env_steps_per_epoch} env steps, sampling={cfg.sampling}, backend={cfg.backend}")
+    where = f"{mesh.size} devices" if mesh is not None else f"1 {jax.default_backend()} device"
+    log(f"[finetune] {len(runs)} runs (betas {list(cfg.betas)} x {cfg.seeds} seeds; runs of one seed share "
+        f"its random stream) x {cfg.epochs} epochs of {cfg.env_steps_per_epoch} env steps, "
+        f"sampling={cfg.sampling}, backend={cfg.backend}, on {where}")
 
     def epoch(states, e):
         n_chunks = cfg.first_epoch_multiplier if e == 0 else 1
@@ -261,7 +265,7 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
         return states, m
 
     def evaluate(states, e):
-        ret = np.asarray(eval_fn(states, jax.random.fold_in(k_eval, e)))
+        ret = np.asarray(eval_fn(states, jax.random.split(jax.random.fold_in(k_eval, e), len(runs))))
         return {"return": ret.mean(1), "return_std": ret.std(1),
                 "score": normalized_score(env_name, ret.mean(1)),
                 "eval_env_steps": np.asarray(states.env_steps)}

@@ -18,6 +18,7 @@ from upq_jax.data.dataset import Dataset, sample
 from upq_jax.ensemble import deterministic_ensemble_action
 from upq_jax.evaluate import episode_returns
 from upq_jax.networks import AgentSpec
+from upq_jax.sharding import shard_runs
 
 
 def init_agents(key: jax.Array, config: cql.CQLConfig, n_agents: int) -> cql.CQLState:
@@ -25,8 +26,9 @@ def init_agents(key: jax.Array, config: cql.CQLConfig, n_agents: int) -> cql.CQL
     return jax.vmap(cql.init, in_axes=(0, None))(jax.random.split(key, n_agents), config)
 
 
-def make_epoch_fn(steps: int, batch_size: int):
-    """jitted ``(states [N], keys [N], dataset, hparams) -> (states, mean metrics [N])``."""
+def make_epoch_fn(steps: int, batch_size: int, mesh=None):
+    """jitted ``(states [N], keys [N], dataset, hparams) -> (states, mean metrics [N])``; with a
+    `mesh` (see `upq_jax.sharding`) the agents are split over its devices."""
 
     def agent_epoch(state, key, dataset: Dataset, hparams: cql.CQLHParams):
         def body(st, k):
@@ -36,7 +38,10 @@ def make_epoch_fn(steps: int, batch_size: int):
         state, metrics = jax.lax.scan(body, state, jax.random.split(key, steps))
         return state, jax.tree.map(jnp.mean, metrics)
 
-    return jax.jit(jax.vmap(agent_epoch, in_axes=(0, 0, None, None)))
+    fn = jax.vmap(agent_epoch, in_axes=(0, 0, None, None))
+    if mesh is not None:
+        fn = shard_runs(fn, mesh, (True, True, False, False), n_out=2)
+    return jax.jit(fn)
 
 
 def make_eval_fn(env, num_episodes: int):

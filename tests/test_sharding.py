@@ -1,0 +1,38 @@
+"""The runs axis sharded over 4 (virtual CPU) devices gives the results of the unsharded sweep."""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+SCRIPT = textwrap.dedent('''
+    import jax, numpy as np
+    assert jax.device_count() == 4, jax.devices()
+    import test_finetune as T
+    from npref import arrays
+    from upq_jax import pytree
+    from upq_jax.sharding import runs_mesh
+    betas = [0.1, 0.01, 0.001, 0.0]
+    keys = jax.random.split(jax.random.key(1), 4)
+    hps = pytree.stack([T.hp(b) for b in betas])
+    init = lambda: T.F.init_runs(keys, T.AGENT, T.OFF, T.ENV, T.LOOP, capacity=200, density_hidden=(32, 32))
+    plain, mesh = T.F.make_epoch_fn(T.ENV, T.LOOP), runs_mesh()
+    sharded = T.F.make_epoch_fn(T.ENV, T.LOOP, mesh=mesh)
+    a, ma = plain(init(), hps, T.OFF, 1)
+    b, mb = sharded(init(), hps, T.OFF, 1)
+    assert len(b.agent.log_alpha.sharding.device_set) == 4
+    for x, y in zip(arrays(a.replace(env=None)), arrays(b.replace(env=None)), strict=True):
+        np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
+    ev_keys = jax.random.split(jax.random.key(7), 4)
+    np.testing.assert_allclose(T.F.make_eval_fn(T.ENV, 2)(a, ev_keys),
+                               T.F.make_eval_fn(T.ENV, 2, mesh=mesh)(b, ev_keys), rtol=1e-4)
+    print("SHARDED-OK")
+''')
+
+
+def test_sharded_sweep_equals_unsharded():
+    here = os.path.dirname(__file__)
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": here + os.pathsep + os.environ.get("PYTHONPATH", ""),
+           "XLA_FLAGS": "--xla_force_host_platform_device_count=4 --xla_cpu_multi_thread_eigen=false"}
+    out = subprocess.run([sys.executable, "-c", SCRIPT], env=env, capture_output=True, text=True, timeout=900)
+    assert "SHARDED-OK" in out.stdout, out.stdout[-2000:] + out.stderr[-4000:]
