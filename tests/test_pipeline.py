@@ -34,19 +34,22 @@ def run(args, capsys=None):
     return rc, out
 
 
-def test_run_end_to_end_then_cached(tmp_path, hopper_file, capsys):
+def test_run_end_to_end_then_cached(tmp_path, monkeypatch, capsys):
+    """A fresh machine: no dataset anywhere, so it is generated from the committed hopper policy."""
+    monkeypatch.setenv("UPQ_JAX_DATA_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path / "no_d4rl"))
     out = tmp_path / "res"
-    args = ["run", "--task", "hopper-medium", "--preset", "test", "--out", str(out),
-            "--data.dataset", str(hopper_file), "--no-progress"]
+    args = ["run", "--task", "hopper-medium", "--preset", "test", "--out", str(out), "--no-progress"]
     rc, cap = run(args, capsys)
     assert rc == 0, cap.err
+    assert "generated" in cap.out and list((tmp_path / "cache").rglob("hopper_medium-v2.hdf5"))
     rows = [json.loads(x) for x in (out / "finetune" / "metrics.jsonl").read_text().splitlines()]
     assert rows and rows[0]["epoch"] == 0 and "return" in rows[-1] and len(rows[-1]["return"]) == 2
     assert (out / "curves.png").stat().st_size > 1000
     summary = json.loads((out / "summary.json").read_text())
     assert {r["method"] for r in summary["table"]} == {"CQL", "UPQ b=0.01", "Off2OnRL"}
     assert "NOT comparable" in (out / "summary.md").read_text()
-    assert json.loads((out / "dataset.json").read_text())["source"] == "path"
+    assert json.loads((out / "dataset.json").read_text())["source"] == "generated"
     rc, cap = run(args, capsys)
     assert rc == 0 and "[pretrain] done already" in cap.out and "[finetune] done already" in cap.out
 
