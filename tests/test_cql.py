@@ -8,6 +8,7 @@ import pytest
 from scipy.special import logsumexp
 
 from upq_jax import cql, pytree
+from upq_jax.bench import random_batch
 from upq_jax.networks import AgentSpec
 from upq_jax.types import Transition
 
@@ -15,15 +16,7 @@ SPEC = AgentSpec(4, 2, (16, 16))
 
 
 def batch_of(key, b=32, spec=SPEC):
-    k = jax.random.split(key, 4)
-    return Transition(
-        obs=jax.random.normal(k[0], (b, spec.obs_dim)),
-        action=jnp.tanh(jax.random.normal(k[1], (b, spec.action_dim))),
-        reward=jax.random.normal(k[2], (b,)),
-        next_obs=jax.random.normal(k[3], (b, spec.obs_dim)),
-        terminated=jnp.zeros((b,), bool),
-        truncated=jnp.zeros((b,), bool),
-    )
+    return random_batch(key, spec, b)
 
 
 @pytest.mark.parametrize("temperature", [1.0, 0.5])

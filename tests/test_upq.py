@@ -7,23 +7,15 @@ import numpy as np
 import pytest
 
 from upq_jax import pytree, upq
+from upq_jax.bench import random_batch
 from upq_jax.networks import AgentSpec
-from upq_jax.types import Transition
 
 SPEC = AgentSpec(5, 3, (16, 16))
 N, B = 4, 32
 
 
 def make_batch(key, b=B, spec=SPEC, done_frac=0.25):
-    k = jax.random.split(key, 5)
-    return Transition(
-        obs=jax.random.normal(k[0], (b, spec.obs_dim)),
-        action=jnp.tanh(jax.random.normal(k[1], (b, spec.action_dim))),
-        reward=jax.random.normal(k[2], (b,)),
-        next_obs=jax.random.normal(k[3], (b, spec.obs_dim)),
-        terminated=jax.random.uniform(k[4], (b,)) < done_frac,
-        truncated=jnp.zeros((b,), bool),
-    )
+    return random_batch(key, spec, b, done_frac)
 
 
 def perturbed_state(target="member", seed=0):

@@ -42,14 +42,15 @@ def time_fn(fn: Callable[[], object], repeats: int = 5) -> tuple[float, list[flo
     return float(np.median(times)), times
 
 
-def random_batch(key: jax.Array, spec: AgentSpec, batch: int) -> Transition:
-    k = jax.random.split(key, 4)
+def random_batch(key: jax.Array, spec: AgentSpec, batch: int, done_frac: float = 0.0) -> Transition:
+    """Synthetic `Transition` [batch, ...] (benchmarks and tests; speed does not depend on values)."""
+    k = jax.random.split(key, 5)
     return Transition(
         obs=jax.random.normal(k[0], (batch, spec.obs_dim)),
         action=jnp.tanh(jax.random.normal(k[1], (batch, spec.action_dim))),
         reward=jax.random.normal(k[2], (batch,)),
         next_obs=jax.random.normal(k[3], (batch, spec.obs_dim)),
-        terminated=jnp.zeros((batch,), bool),
+        terminated=jax.random.uniform(k[4], (batch,)) < done_frac,
         truncated=jnp.zeros((batch,), bool),
     )
 

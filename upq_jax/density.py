@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from upq_jax.networks import DensityRatioNet
+from upq_jax.networks import DensityRatioNet, validate_dims
 from upq_jax.optim import adam_init, adam_step
 from upq_jax.types import Transition
 
@@ -35,12 +35,8 @@ class DensityConfig:
     hidden: tuple[int, ...] = (256, 256)
 
     def __post_init__(self):
-        if self.obs_dim <= 0 or self.action_dim <= 0:
-            raise ValueError(
-                f"DensityConfig needs positive obs_dim and action_dim, got {self.obs_dim}, "
-                f"{self.action_dim}"
-            )
-        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        hidden = validate_dims("DensityConfig", self.obs_dim, self.action_dim, self.hidden)
+        object.__setattr__(self, "hidden", hidden)
 
     @property
     def net(self) -> DensityRatioNet:

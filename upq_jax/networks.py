@@ -90,6 +90,13 @@ class DensityRatioNet(nn.Module):
         return nn.relu(out[..., 0])
 
 
+def validate_dims(owner: str, obs_dim: int, action_dim: int, hidden) -> tuple[int, ...]:
+    """One-line error unless both dims are positive; returns hidden as a tuple of ints."""
+    if obs_dim <= 0 or action_dim <= 0:
+        raise ValueError(f"{owner} needs positive obs_dim and action_dim, got {obs_dim}, {action_dim}")
+    return tuple(int(h) for h in hidden)
+
+
 @dataclasses.dataclass(frozen=True)
 class AgentSpec:
     """Static description of one actor-critic agent (hashable; safe as a static jit argument)."""
@@ -99,12 +106,7 @@ class AgentSpec:
     hidden: tuple[int, ...] = (256, 256)
 
     def __post_init__(self):
-        if self.obs_dim <= 0 or self.action_dim <= 0:
-            raise ValueError(
-                f"AgentSpec needs positive obs_dim and action_dim, got {self.obs_dim}, "
-                f"{self.action_dim}"
-            )
-        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        object.__setattr__(self, "hidden", validate_dims("AgentSpec", self.obs_dim, self.action_dim, self.hidden))
 
     @property
     def actor(self) -> Actor:

@@ -44,7 +44,7 @@ def plot_panels(panels: dict[str, tuple[Curves, dict[str, float] | None]], path:
     nrows = -(-n // ncols)
     fig, axes = plt.subplots(nrows, ncols, figsize=(4.4 * ncols, 3.3 * nrows), dpi=120, squeeze=False)
     colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for ax, (title, (curves, ref)) in zip(axes.flat, panels.items()):
+    for ax, (title, (curves, ref)) in zip(axes.flat, panels.items(), strict=False):
         _draw(ax, curves, title, ref, colors)
     for ax in list(axes.flat)[n:]:
         ax.axis("off")
