@@ -85,9 +85,15 @@ def prepare_out(st: Stages) -> Path:
                 f"{out} holds results of task={have.get('task')} preset={have.get('preset')}; "
                 "pass --force to overwrite or choose another --out"
             )
-    write_json(cfg_path, {**want, "data": C.to_dict(st.data), "pretrain": C.to_dict(st.pretrain),
-                          "finetune": C.to_dict(st.finetune)})
+    else:
+        record_config(st)
     return out
+
+
+def record_config(st: Stages) -> None:
+    """config.json: the settings behind the folder's results (rewritten once stages accept them)."""
+    write_json(st.out / "config.json", {"task": st.task, "preset": st.preset, "data": C.to_dict(st.data),
+                                        "pretrain": C.to_dict(st.pretrain), "finetune": C.to_dict(st.finetune)})
 
 
 def _stage_dir(out: Path, name: str, fp: str, force: bool, log: Log) -> tuple[Path, bool]:
@@ -404,9 +410,9 @@ def run_all(st: Stages, upto: str = "report", ensemble: Path | None = None, log:
     if upto == "data":
         return None
     ens = ensemble if ensemble is not None else stage_pretrain(st, dataset, info, log)
-    if upto == "pretrain":
-        return None
-    stage_finetune(st, dataset, info, Path(ens), log)
-    if upto == "finetune":
+    if upto != "pretrain":
+        stage_finetune(st, dataset, info, Path(ens), log)
+    record_config(st)  # every stage run so far accepted these settings
+    if upto in ("pretrain", "finetune"):
         return None
     return stage_report(st, log)
