@@ -170,10 +170,13 @@ def bench_finetune(runs: tuple[int, ...] = (1, 16), env_name: str = "hopper", ba
     return records
 
 
-def run(what: str = "all", small: bool = False) -> list[dict]:
-    """Dispatch for `python -m upq_jax bench`; `small` shrinks sizes for a CPU smoke run."""
+def run(what: str = "all", small: bool | None = None) -> list[dict]:
+    """Dispatch for `python -m upq_jax bench`; `small` shrinks sizes for a CPU smoke run (the
+    default without a GPU, where the full sizes take hours). Records carry the flag."""
     from upq_jax.envs.bench import bench_envs
 
+    if small is None:
+        small = jax.default_backend() == "cpu"
     records: list[dict] = []
     if what in ("update", "all"):
         records += bench_update(steps=50 if small else 1000, hidden=(64, 64) if small else (256, 256))

@@ -132,8 +132,8 @@ class BenchArgs:
 
     what: tyro.conf.Positional[Literal["update", "env", "pretrain", "finetune", "data", "all"]] = "all"
     out: Path = Path("bench.json")
-    small: bool = False
-    """small sizes (for a CPU smoke run; figures then say so)"""
+    small: bool | None = None
+    """small sizes (figures then say so); default: small without a GPU, full sizes with one"""
 
 
 def _bench(argv: list[str]) -> int:
