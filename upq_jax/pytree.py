@@ -18,11 +18,3 @@ def stack(trees: Sequence):
 def index(tree, i):
     """Leaf-wise ``x[i]``: one run out of a stacked tree."""
     return jax.tree.map(lambda x: x[i], tree)
-
-
-def leading_size(tree) -> int:
-    """The common size of axis 0 of every leaf (raises when they disagree)."""
-    sizes = {x.shape[0] for x in jax.tree.leaves(tree) if getattr(x, "ndim", 0) > 0}
-    if len(sizes) != 1:
-        raise ValueError(f"leaves disagree on their leading axis: sizes {sorted(sizes)}")
-    return sizes.pop()
