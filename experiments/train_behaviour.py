@@ -26,7 +26,7 @@ import numpy as np
 from upq_jax import density, pytree, sac
 from upq_jax import finetune as F
 from upq_jax.envs import ENV_NAMES, make_env, normalized_score
-from upq_jax.evaluate import episode_returns
+from upq_jax.evaluate import many_episode_returns
 from upq_jax.networks import AgentSpec
 from upq_jax.types import Transition
 
@@ -42,9 +42,7 @@ def evaluate_fn(env, spec, episodes):
     @jax.jit
     def ev(actors, key):  # actors [R, ...] (no member axis)
         r = jax.tree.leaves(actors)[0].shape[0]
-        ret, _ = jax.vmap(episode_returns, in_axes=(None, None, 0, 0, None))(
-            env, act, actors, jax.random.split(key, r), episodes)
-        return ret
+        return many_episode_returns(env, act, actors, jax.random.split(key, r), episodes)
 
     return ev
 

@@ -39,3 +39,10 @@ def episode_returns(
     )
     (_, ret, length, _), _ = jax.lax.scan(body, init, None, length=env.max_episode_steps)
     return ret, length
+
+
+def many_episode_returns(env, act_fn: Callable, params, keys: jax.Array, num_episodes: int) -> jax.Array:
+    """`episode_returns` for R parameter sets at once: params leaves ``[R, ...]``, keys ``[R]``
+    -> returns ``[R, E]`` (all R x E episodes step together in one batched env)."""
+    ret, _ = jax.vmap(episode_returns, in_axes=(None, None, 0, 0, None))(env, act_fn, params, keys, num_episodes)
+    return ret

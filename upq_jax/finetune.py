@@ -23,7 +23,7 @@ from flax import struct
 
 from upq_jax import density, replay, upq
 from upq_jax.ensemble import deterministic_ensemble_action, sample_ensemble_action
-from upq_jax.evaluate import episode_returns
+from upq_jax.evaluate import many_episode_returns
 from upq_jax.sharding import shard_runs
 from upq_jax.types import Transition
 
@@ -191,10 +191,7 @@ def make_eval_fn(env, num_episodes: int, mesh=None):
     def evaluate(states: FinetuneState, keys):
         spec = states.agent.config.spec
         act = lambda actor, obs: deterministic_ensemble_action(spec.actor_apply, actor, obs)
-        ret, _ = jax.vmap(episode_returns, in_axes=(None, None, 0, 0, None))(
-            env, act, states.agent.actor, keys, num_episodes
-        )
-        return ret
+        return many_episode_returns(env, act, states.agent.actor, keys, num_episodes)
 
     if mesh is not None:
         evaluate = shard_runs(evaluate, mesh, (True, True), n_out=1)

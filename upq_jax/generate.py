@@ -462,8 +462,8 @@ def build_dataset(
 
 def describe(path: str | os.PathLike) -> dict[str, Any]:
     """Statistics of a D4RL-layout file: transitions, episodes, returns and normalised scores."""
-    from upq_jax.data import episode_returns, read_d4rl
-    from upq_jax.envs import REF_SCORES, normalized_score, parse_task
+    from upq_jax.data import episode_returns, read_d4rl, return_stats
+    from upq_jax.envs import parse_task
 
     rows, meta = read_d4rl(path, infos=False)
     env_name, kind = meta.get("env_name"), meta.get("kind")
@@ -472,25 +472,20 @@ def describe(path: str | os.PathLike) -> dict[str, Any]:
             env_name, kind = parse_task(Path(path).name.removesuffix(".hdf5"))
         except ValueError:
             env_name = None
+    stats = return_stats(env_name, rows)
     returns = episode_returns(rows["rewards"], rows["terminals"], rows["timeouts"])
     out: dict[str, Any] = {
         "path": os.fspath(path),
         "env_name": env_name,
         "kind": kind,
         "transitions": int(len(rows["rewards"])),
-        "episodes": int(len(returns)),
+        "episodes": stats.pop("n_episodes"),
         "terminals": int(rows["terminals"].sum()),
         "timeouts": int(rows["timeouts"].sum()),
-        "return_mean": float(returns.mean()),
-        "return_std": float(returns.std()),
+        **stats,
         "return_min": float(returns.min()),
         "return_max": float(returns.max()),
-        "score_mean": None,
-        "score_std": None,
     }
-    if env_name in REF_SCORES:
-        scores = np.asarray(normalized_score(env_name, returns))
-        out["score_mean"], out["score_std"] = float(scores.mean()), float(scores.std())
     out["metadata"] = {k: v for k, v in meta.items() if isinstance(v, str | int | float | bool)}
     return out
 

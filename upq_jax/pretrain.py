@@ -16,7 +16,7 @@ from upq_jax import cql
 from upq_jax.checkpoint import load_params, save_params
 from upq_jax.data.dataset import Dataset, sample
 from upq_jax.ensemble import deterministic_ensemble_action
-from upq_jax.evaluate import episode_returns
+from upq_jax.evaluate import episode_returns, many_episode_returns
 from upq_jax.networks import AgentSpec
 from upq_jax.sharding import shard_runs
 
@@ -49,17 +49,14 @@ def make_eval_fn(env, num_episodes: int):
 
     Deterministic policies: tanh(mu_i) for each agent, tanh(mu_E) for the ensemble (Eq. 2).
     """
-    spec_of = lambda states: states.config.spec
 
     def evaluate(states: cql.CQLState, key):
-        spec = spec_of(states)
+        spec = states.config.spec
         single = lambda p, obs: jnp.tanh(spec.actor_apply(p, obs)[0])
         ens = lambda p, obs: deterministic_ensemble_action(spec.actor_apply, p, obs)
         k_agents, k_ens = jax.random.split(key)
         n = jax.tree.leaves(states.actor)[0].shape[0]
-        agent_ret, _ = jax.vmap(episode_returns, in_axes=(None, None, 0, 0, None))(
-            env, single, states.actor, jax.random.split(k_agents, n), num_episodes
-        )
+        agent_ret = many_episode_returns(env, single, states.actor, jax.random.split(k_agents, n), num_episodes)
         ens_ret, _ = episode_returns(env, ens, states.actor, k_ens, num_episodes)
         return agent_ret, ens_ret
 

@@ -23,8 +23,3 @@ def init(key: jax.Array, spec: AgentSpec, init_alpha: float = 1.0) -> upq.UPQSta
 def hparams(action_dim: int, **kwargs) -> upq.UPQHParams:
     """rlkit SAC defaults (lr 3e-4, gamma 0.99, tau 5e-3, target entropy -|A|), beta = 0."""
     return upq.UPQHParams.create(action_dim, beta=0.0, **kwargs)
-
-
-def actor_params(state: upq.UPQState):
-    """The single member's actor parameters (no member axis)."""
-    return jax.tree.map(lambda x: x[0], state.actor)

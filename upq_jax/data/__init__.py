@@ -1,7 +1,7 @@
 """Offline datasets: D4RL/Minari readers, the D4RL writer, resolution, the on-device `Dataset`."""
 
 from upq_jax.data.d4rl import check_arrays, d4rl_filename, read_d4rl, to_transitions, write_d4rl
-from upq_jax.data.dataset import Dataset, DatasetError, DatasetInfo, episode_returns, sample
+from upq_jax.data.dataset import Dataset, DatasetError, DatasetInfo, episode_returns, return_stats, sample
 from upq_jax.data.minari import read_minari
 from upq_jax.data.resolve import default_paths, resolve_dataset
 
@@ -16,6 +16,7 @@ __all__ = [
     "read_d4rl",
     "read_minari",
     "resolve_dataset",
+    "return_stats",
     "sample",
     "to_transitions",
     "write_d4rl",

@@ -60,6 +60,22 @@ def episode_returns(rewards: np.ndarray, terminals: np.ndarray, timeouts: np.nda
     return cumulative[ends + 1] - cumulative[starts]
 
 
+def return_stats(env_name: str | None, rows: dict[str, np.ndarray]) -> dict[str, Any]:
+    """Episode statistics of raw D4RL rows: n_episodes, return mean/std, and the D4RL normalised
+    score mean/std (None for an environment without reference scores)."""
+    from upq_jax.envs import REF_SCORES, normalized_score
+
+    returns = episode_returns(rows["rewards"], rows["terminals"], rows["timeouts"])
+    scores = np.asarray(normalized_score(env_name, returns)) if env_name in REF_SCORES else None
+    return {
+        "n_episodes": len(returns),
+        "return_mean": float(returns.mean()),
+        "return_std": float(returns.std()),
+        "score_mean": None if scores is None else float(scores.mean()),
+        "score_std": None if scores is None else float(scores.std()),
+    }
+
+
 @dataclasses.dataclass
 class DatasetInfo:
     """Where a dataset came from and what it holds (host side, for logs and results).

@@ -11,7 +11,7 @@ import numpy as np
 
 from upq_jax.data import minari
 from upq_jax.data.d4rl import d4rl_filename, read_d4rl, to_transitions
-from upq_jax.data.dataset import Dataset, DatasetError, DatasetInfo, episode_returns
+from upq_jax.data.dataset import Dataset, DatasetError, DatasetInfo, return_stats
 
 
 def default_paths() -> dict[str, Path]:
@@ -46,12 +46,10 @@ def _summarise(
     log: Callable[[str], Any],
 ) -> tuple[Dataset, DatasetInfo]:
     """Checked raw rows -> (Dataset, DatasetInfo), logging the source and a summary."""
-    from upq_jax.envs import REF_SCORES, normalized_score, parse_task
+    from upq_jax.envs import parse_task
 
     env_name, kind = parse_task(task)
     transitions = to_transitions(rows, path)
-    returns = episode_returns(rows["rewards"], rows["terminals"], rows["timeouts"])
-    scores = np.asarray(normalized_score(env_name, returns)) if env_name in REF_SCORES else None
     info = DatasetInfo(
         task=task,
         env_name=env_name,
@@ -59,15 +57,11 @@ def _summarise(
         source=source,
         path=os.fspath(path),
         n_transitions=len(transitions["reward"]),
-        n_episodes=len(returns),
-        return_mean=float(returns.mean()),
-        return_std=float(returns.std()),
-        score_mean=None if scores is None else float(scores.mean()),
-        score_std=None if scores is None else float(scores.std()),
+        **return_stats(env_name, rows),
         metadata={k: v for k, v in metadata.items() if isinstance(v, str | int | float | bool)},
     )
     dropped = len(rows["rewards"]) - info.n_transitions
-    score = "" if scores is None else f", score {info.score_mean:.1f} ± {info.score_std:.1f}"
+    score = "" if info.score_mean is None else f", score {info.score_mean:.1f} ± {info.score_std:.1f}"
     note = f" [{minari.V5_NOTE}]" if source == "minari" else ""
     log(
         f"dataset {task}: {source} {info.path} ({info.n_transitions:,} transitions, {dropped:,}"
