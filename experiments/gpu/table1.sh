@@ -5,13 +5,24 @@
 #   source experiments/gpu/setup.sh
 #   bash experiments/gpu/table1.sh OUT SECONDS TASK [TASK ...] -- [run options, e.g. --finetune.seeds 2]
 # Results folders: $UPQ_JAX_RUNS (default /tmp/runs)/<task>/paper; OUT gets the logs, the
-# tables (table1-paper.md/.csv, figure2-paper.png) and runs.tgz (every folder, checkpoints excluded).
+# tables (table1-paper.md/.csv, figure2-paper.png) and runs.tgz (every folder, checkpoints
+# excluded; finished pretraining stages keep their ensemble.msgpack).
+# Across leases (the machine's files go with it): an unfinished pretraining stage also leaves
+# OUT/ckpt-<task>.tgz (its latest checkpoint, ~13 MB for 4 agents of 2 x 256). Put the
+# returned runs.tgz / ckpt-*.tgz into the checkout's git-ignored folder $UPQ_JAX_CARRY
+# (default .runs/), carry it, and the next lease unpacks them before it starts (files already
+# on the machine are kept), so pretraining resumes from its checkpoint. Fine-tuning
+# checkpoints hold the replay buffers (hundreds of MB) and do not travel: a fine-tuning stage
+# restarts in a new lease, from the carried pretrained ensemble.
 out=${1:?out dir}; secs=${2:?seconds}; shift 2
 tasks=()
 while [ $# -gt 0 ] && [ "$1" != "--" ]; do tasks+=("$1"); shift; done
 [ "${1:-}" = "--" ] && shift
-runs=${UPQ_JAX_RUNS:-/tmp/runs}
+runs=${UPQ_JAX_RUNS:-/tmp/runs}; carry=${UPQ_JAX_CARRY:-.runs}
 mkdir -p "$out" "$runs"
+for f in "$carry"/runs.tgz "$carry"/ckpt-*.tgz; do
+  [ -e "$f" ] && tar -C "$runs" --skip-old-files -xzf "$f" && echo "[table1] unpacked $f"
+done
 for t in "${tasks[@]}"; do
   timeout -s INT "$secs" python3 -m upq_jax run --task "$t" --out "$runs/$t/paper" "$@" >> "$out/$t.log" 2>&1 &
 done
@@ -19,3 +30,9 @@ wait
 for t in "${tasks[@]}"; do echo "=== $t"; tr '\r' '\n' < "$out/$t.log" | grep -v -i "warning\|settotalmass" | tail -n 4; done
 python3 experiments/table1.py --collect-only --results "$runs" --tasks "${tasks[@]}" --out "$out/tables" | tail -n 12
 tar -C "$runs" --exclude=ckpt -czf "$out/runs.tgz" .
+for t in "${tasks[@]}"; do
+  p="$t/paper/pretrain"
+  [ -e "$runs/$p/done.json" ] && continue
+  s=$(ls "$runs/$p/ckpt" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -n 1)
+  [ -n "$s" ] && tar -C "$runs" -czf "$out/ckpt-$t.tgz" "$p/ckpt/$s" && echo "[table1] $t: pretraining checkpoint $s -> $out/ckpt-$t.tgz"
+done
