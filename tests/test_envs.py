@@ -85,10 +85,11 @@ def first_termination(terminated):
 
 
 # ---------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("name", ENV_NAMES)
-def test_mujoco_backend_is_bit_exact(name):
+@pytest.mark.parametrize("name,nthread", [(n, None) for n in ENV_NAMES] + [("walker2d", 1)])
+def test_mujoco_backend_is_bit_exact(name, nthread):
+    """Against gymnasium at the host's fastest thread count (None) and on one thread."""
     ref = gym_reference(name)
-    env = make_env(name, "mujoco")
+    env = make_env(name, "mujoco", **({} if nthread is None else {"nthread": nthread}))
     state = env.reset_to(ref["qpos0"], ref["qvel0"], jax.random.key(0))
     q64, v64 = env.impl.qpos_qvel_f64(state.physics)
     np.testing.assert_array_equal(q64, ref["qpos0"])

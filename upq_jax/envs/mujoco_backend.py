@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 import os
 import threading
+import time
 
 import jax
 import jax.numpy as jnp
@@ -69,7 +70,11 @@ def rows_to_f64(rows) -> np.ndarray:
 
 
 class MujocoBackend:
-    """Batched C MuJoCo behind a pure callback; `nthread` None picks min(cpus, ceil(B / 8))."""
+    """Batched C MuJoCo behind a pure callback.
+
+    `nthread` None picks, per batch size B, the fastest thread count on this host (see
+    `_fastest_nthread`); results are bit-identical at any thread count.
+    """
 
     name = "mujoco"
 
@@ -142,12 +147,27 @@ class MujocoBackend:
     def _batch(self, n: int) -> tuple[mj_batch.Batch, threading.Lock]:
         with self._lock:
             if n not in self._batches:
-                nthread = self.nthread or min(os.cpu_count() or 1, math.ceil(n / 8))
-                self._batches[n] = (
-                    mj_batch.Batch(self.model, nsim=n, nthread=min(nthread, n)),
-                    threading.Lock(),
-                )
+                nthread = min(self.nthread, n) if self.nthread else self._fastest_nthread(n)
+                self._batches[n] = (mj_batch.Batch(self.model, nsim=n, nthread=nthread), threading.Lock())
             return self._batches[n]
+
+    def _fastest_nthread(self, n: int, steps: int = 4) -> int:
+        """Time `steps` env steps of n simulations from the reset state at 1, 2, 4, ... threads
+        (up to min(cpus, n)); the best of three tries each. Thread wake-ups cost more than
+        they save on small batches, by an amount that depends on the host."""
+        cands = sorted({min(2**i, n, os.cpu_count() or 1) for i in range(16)})
+        best = (math.inf, 1)
+        for c in cands:
+            b = mj_batch.Batch(self.model, nsim=n, nthread=c)
+            b.state[:] = self._row0_f64
+            times = []
+            for _ in range(3):
+                t0 = time.perf_counter()
+                for _ in range(steps):
+                    b.step(nstep=self.spec.frame_skip)
+                times.append(time.perf_counter() - t0)
+            best = min(best, (min(times), c))
+        return best[1]
 
     def _host_step(self, rows, packed):
         """rows uint32 [..., nstate, 2], packed f32 [..., A + 1 + nq + nv] (action, truncate,
