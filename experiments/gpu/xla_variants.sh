@@ -9,6 +9,7 @@ variants=(
   "while-in-command-buffer|--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL"
   "no-command-buffer|--xla_gpu_enable_command_buffer="
   "while-double-buffering|--xla_gpu_enable_while_loop_double_buffering=true"
+  "cublaslt-epilogues|--xla_gpu_enable_cublaslt=true"
 )
 for v in "${variants[@]}"; do
   name=${v%%|*}; flags=${v#*|}
