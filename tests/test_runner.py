@@ -26,13 +26,18 @@ def _init():
     return {"w": jnp.zeros(3), "key": jax.random.key(5)}
 
 
-def test_resume_matches_uninterrupted(tmp_path):
+def test_resume_matches_uninterrupted(tmp_path, monkeypatch):
+    clock = iter(range(10**6))  # a clock that advances 1 s per reading
+    monkeypatch.setattr(runner.time, "perf_counter", lambda: float(next(clock)))
     full, rows_full = runner.run(_toy_loop(tmp_path / "a", 4), _init())
     runner.run(_toy_loop(tmp_path / "b", 2), _init())
     resumed, rows = runner.run(_toy_loop(tmp_path / "b", 4), _init(), resume=True)
     np.testing.assert_array_equal(full["w"], resumed["w"])
     np.testing.assert_array_equal(jax.random.key_data(full["key"]), jax.random.key_data(resumed["key"]))
-    assert [r["epoch"] for r in read_jsonl(tmp_path / "b" / "m.jsonl")] == [1, 2, 3, 4]
+    written = read_jsonl(tmp_path / "b" / "m.jsonl")
+    assert [r["epoch"] for r in written] == [1, 2, 3, 4]
+    walls = [r["wall_s"] for r in written]
+    assert walls == sorted(walls), f"wall time must continue across the resume, got {walls}"
     assert [r["loss"] for r in rows] == pytest.approx([r["loss"] for r in rows_full])
 
 

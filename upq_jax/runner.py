@@ -75,7 +75,7 @@ def run(loop: EpochLoop, state, resume: bool = False):
     if loop.eval_initial and start == 0 and loop.eval_fn is not None and not loop.deferred_eval:
         record({"epoch": 0, **loop.eval_fn(state, 0), "wall_s": 0.0})
 
-    t0 = time.perf_counter()
+    t0 = time.perf_counter() - (rows[-1].get("wall_s", 0.0) if rows else 0.0)  # wall time continues on resume
     bar = tqdm(total=loop.n_epochs, initial=start, desc=loop.name, unit="epoch",
                disable=not loop.progress, dynamic_ncols=True)
     try:
