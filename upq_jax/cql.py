@@ -135,13 +135,14 @@ def critic_values(
     (uniform and pi(.|s) scored at obs, pi(.|s') at next_eval_obs) -> q_data ``[2, B]`` and
     q_random, q_next, q_curr ``[2, K, B]``.
     """
-    k = random_actions.shape[0]
+    k, b = random_actions.shape[:2]
     tile = lambda x: jnp.broadcast_to(x, (k,) + x.shape)  # noqa: E731
+    rows = lambda x: x.reshape((-1, x.shape[-1]))  # noqa: E731  [(1 + 3K) B, D]: one flat GEMM axis
     q = spec.critic_apply(
         critic,
-        jnp.concatenate([obs[None], tile(obs), tile(next_eval_obs), tile(obs)]),
-        jnp.concatenate([data_action[None], random_actions, next_actions, curr_actions]),
-    )  # [2, 1 + 3K, B]
+        rows(jnp.concatenate([obs[None], tile(obs), tile(next_eval_obs), tile(obs)])),
+        rows(jnp.concatenate([data_action[None], random_actions, next_actions, curr_actions])),
+    ).reshape((2, 1 + 3 * k, b))
     return q[:, 0], q[:, 1 : 1 + k], q[:, 1 + k : 1 + 2 * k], q[:, 1 + 2 * k :]
 
 

@@ -59,7 +59,14 @@ class Actor(nn.Module):
 
 
 class TwinCritic(nn.Module):
-    """Two independent Q heads: ``(obs [..., O], action [..., A]) -> q [2, ...]``."""
+    """Two independent Q heads: ``(obs [..., O], action [..., A]) -> q [2, ...]``.
+
+    The input is broadcast to both heads (``[2, ..., O + A]``) rather than shared: with a
+    shared input XLA merges the heads' first layers into one 2 x wider matmul and then
+    transposes its [..., 2, H] output to [2, ..., H] for the second layer (and back in the
+    backward pass). With the flat rows of `cql.critic_values` this made a CQL update 1.31 x
+    faster on a 2-core CPU (`experiments/results/cpu/cql_layout.jsonl`).
+    """
 
     hidden: Sequence[int] = (256, 256)
 
@@ -69,11 +76,12 @@ class TwinCritic(nn.Module):
             MLP,
             variable_axes={"params": 0},
             split_rngs={"params": True},
-            in_axes=None,
+            in_axes=0,
             out_axes=0,
             axis_size=2,
         )(self.hidden, 1)
-        return heads(jnp.concatenate([obs, action], axis=-1))[..., 0]
+        x = jnp.concatenate([obs, action], axis=-1)
+        return heads(jnp.broadcast_to(x, (2,) + x.shape))[..., 0]
 
 
 class DensityRatioNet(nn.Module):
