@@ -99,6 +99,19 @@ def test_vmapped_member_apply_equals_separate_applies():
         np.testing.assert_allclose(log_std[i], npref.actor(npref.member(actor, i), obs)[1], rtol=1e-5, atol=1e-6)
 
 
+def test_critic_with_copied_input_is_the_same_function():
+    """`copy_input` (one input copy per twin head, CQL's layout) changes the program, not Q."""
+    spec = AgentSpec(5, 3, (16, 16))
+    critic = spec.init_critic(jax.random.key(0))
+    obs = jax.random.normal(jax.random.key(2), (7, 8, 5))
+    act = jnp.tanh(jax.random.normal(jax.random.key(3), (7, 8, 3)))
+    q = spec.critic_apply(critic, obs, act, copy_input=True)
+    assert q.shape == (2, 7, 8)
+    np.testing.assert_allclose(q, spec.critic_apply(critic, obs, act), rtol=1e-6, atol=1e-7)
+    ref = npref.twin_q(jax.tree.map(np.asarray, critic), obs.reshape(-1, 5), act.reshape(-1, 3)).reshape(2, 7, 8)
+    np.testing.assert_allclose(q, ref, rtol=1e-5, atol=1e-6)
+
+
 def test_members_are_initialised_independently():
     spec = AgentSpec(5, 3, (16,))
     critic = E.init_members(spec.init_critic, jax.random.key(0), 3)

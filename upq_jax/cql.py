@@ -142,6 +142,7 @@ def critic_values(
         critic,
         rows(jnp.concatenate([obs[None], tile(obs), tile(next_eval_obs), tile(obs)])),
         rows(jnp.concatenate([data_action[None], random_actions, next_actions, curr_actions])),
+        copy_input=True,
     ).reshape((2, 1 + 3 * k, b))
     return q[:, 0], q[:, 1 : 1 + k], q[:, 1 + k : 1 + 2 * k], q[:, 1 + 2 * k :]
 

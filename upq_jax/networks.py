@@ -61,14 +61,17 @@ class Actor(nn.Module):
 class TwinCritic(nn.Module):
     """Two independent Q heads: ``(obs [..., O], action [..., A]) -> q [2, ...]``.
 
-    The input is broadcast to both heads (``[2, ..., O + A]``) rather than shared: with a
-    shared input XLA merges the heads' first layers into one 2 x wider matmul and then
-    transposes its [..., 2, H] output to [2, ..., H] for the second layer (and back in the
-    backward pass). With the flat rows of `cql.critic_values` this made a CQL update 1.31 x
-    faster on a 2-core CPU (`experiments/results/cpu/cql_layout.jsonl`).
+    `copy_input` gives each head its own copy of the input (``[2, ..., O + A]``) instead of
+    sharing it. With a shared input XLA merges the heads' first layers into one 2 x wider
+    matmul and then transposes its [..., 2, H] output to [2, ..., H] (and back in the backward
+    pass): cheap and faster for a batch of 256 rows, but for CQL's (1 + 3K) B rows the copy
+    made an update 1.31 x faster on a 2-core CPU (`experiments/results/cpu/cql_layout.jsonl`),
+    while the UPQ update of 16 runs (batch 256) was 5-14% slower with it. The parameters are
+    the same either way.
     """
 
     hidden: Sequence[int] = (256, 256)
+    copy_input: bool = False
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
@@ -76,12 +79,12 @@ class TwinCritic(nn.Module):
             MLP,
             variable_axes={"params": 0},
             split_rngs={"params": True},
-            in_axes=0,
+            in_axes=0 if self.copy_input else None,
             out_axes=0,
             axis_size=2,
         )(self.hidden, 1)
         x = jnp.concatenate([obs, action], axis=-1)
-        return heads(jnp.broadcast_to(x, (2,) + x.shape))[..., 0]
+        return heads(jnp.broadcast_to(x, (2,) + x.shape) if self.copy_input else x)[..., 0]
 
 
 class DensityRatioNet(nn.Module):
@@ -135,5 +138,6 @@ class AgentSpec:
     def actor_apply(self, params, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
         return self.actor.apply({"params": params}, obs)
 
-    def critic_apply(self, params, obs: jax.Array, action: jax.Array) -> jax.Array:
-        return self.critic.apply({"params": params}, obs, action)
+    def critic_apply(self, params, obs: jax.Array, action: jax.Array, copy_input: bool = False) -> jax.Array:
+        """q [2, ...]; `copy_input` pays off for many rows (see `TwinCritic`)."""
+        return TwinCritic(self.hidden, copy_input).apply({"params": params}, obs, action)
