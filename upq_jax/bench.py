@@ -7,6 +7,7 @@ the device is named in every record so figures are never compared across machine
 from __future__ import annotations
 
 import dataclasses
+import os
 import platform
 import time
 from collections.abc import Callable
@@ -29,6 +30,7 @@ def device_info() -> dict:
         "jax": jax.__version__,
         "host": platform.node(),
         "matmul_precision": str(jax.config.jax_default_matmul_precision),
+        "upq_jax_dir": os.path.dirname(os.path.abspath(__file__)),
     }
 
 
