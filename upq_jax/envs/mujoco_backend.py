@@ -73,7 +73,7 @@ class MujocoBackend:
     """Batched C MuJoCo behind a pure callback.
 
     `nthread` None picks, per batch size B, the fastest thread count on this host (see
-    `_fastest_nthread`); results are bit-identical at any thread count.
+    `_fastest_batch`); results are bit-identical at any thread count.
     """
 
     name = "mujoco"
@@ -147,17 +147,18 @@ class MujocoBackend:
     def _batch(self, n: int) -> tuple[mj_batch.Batch, threading.Lock]:
         with self._lock:
             if n not in self._batches:
-                nthread = min(self.nthread, n) if self.nthread else self._fastest_nthread(n)
-                self._batches[n] = (mj_batch.Batch(self.model, nsim=n, nthread=nthread), threading.Lock())
+                batch = (mj_batch.Batch(self.model, nsim=n, nthread=min(self.nthread, n)) if self.nthread
+                         else self._fastest_batch(n))
+                self._batches[n] = (batch, threading.Lock())
             return self._batches[n]
 
-    def _fastest_nthread(self, n: int, steps: int = 4) -> int:
-        """Time `steps` env steps of n simulations from the reset state at 1, 2, 4, ... threads
-        (up to min(cpus, n)); the best of three tries each. Thread wake-ups cost more than
-        they save on small batches, by an amount that depends on the host."""
-        cands = sorted({min(2**i, n, os.cpu_count() or 1) for i in range(16)})
-        best = (math.inf, 1)
-        for c in cands:
+    def _fastest_batch(self, n: int, steps: int = 4) -> mj_batch.Batch:
+        """The Batch of n simulations on 1, 2, 4, ... threads (up to min(cpus, n)) that steps
+        fastest: `steps` env steps from the reset state, best of three tries each. Thread
+        wake-ups cost more than they save on small batches, by an amount that depends on the
+        host. Every call overwrites the state, so the timing steps leave nothing behind."""
+        best = (math.inf, None)
+        for c in sorted({min(2**i, n, os.cpu_count() or 1) for i in range(16)}):
             b = mj_batch.Batch(self.model, nsim=n, nthread=c)
             b.state[:] = self._row0_f64
             times = []
@@ -166,7 +167,8 @@ class MujocoBackend:
                 for _ in range(steps):
                     b.step(nstep=self.spec.frame_skip)
                 times.append(time.perf_counter() - t0)
-            best = min(best, (min(times), c))
+            if min(times) < best[0]:
+                best = (min(times), b)
         return best[1]
 
     def _host_step(self, rows, packed):
