@@ -9,8 +9,10 @@ from upq_jax import runner
 from upq_jax.checkpoint import Checkpointer, load_params, read_jsonl, save_params, write_atomic
 
 
-def _toy_loop(tmp_path, n_epochs, poison_at=None):
+def _toy_loop(tmp_path, n_epochs, poison_at=None, interrupt_at=None, ckpt_every=1):
     def epoch_fn(state, e):
+        if e == interrupt_at:
+            raise KeyboardInterrupt
         k = jax.random.fold_in(jax.random.key(0), e)
         w = state["w"] + jax.random.normal(k, state["w"].shape)
         loss = float(jnp.sum(w**2)) if e != poison_at else float("nan")
@@ -18,7 +20,7 @@ def _toy_loop(tmp_path, n_epochs, poison_at=None):
 
     return runner.EpochLoop(name="toy", n_epochs=n_epochs, steps_per_epoch=10, epoch_fn=epoch_fn,
                             eval_fn=lambda s, e: {"eval": float(s["w"].sum())}, eval_every=2,
-                            checkpointer=Checkpointer(tmp_path / "ckpt"), ckpt_every=1,
+                            checkpointer=Checkpointer(tmp_path / "ckpt"), ckpt_every=ckpt_every,
                             metrics_path=tmp_path / "m.jsonl", progress=False)
 
 
@@ -39,6 +41,17 @@ def test_resume_matches_uninterrupted(tmp_path, monkeypatch):
     walls = [r["wall_s"] for r in written]
     assert walls == sorted(walls), f"wall time must continue across the resume, got {walls}"
     assert [r["loss"] for r in rows] == pytest.approx([r["loss"] for r in rows_full])
+
+
+def test_ctrl_c_checkpoints_the_last_finished_epoch_and_resume_matches(tmp_path):
+    full, _ = runner.run(_toy_loop(tmp_path / "a", 5, ckpt_every=10), _init())
+    msg = r"toy: interrupted after 3 of 5 epochs; last checkpoint: .*ckpt/3; run the same command again"
+    with pytest.raises(runner.Interrupted, match=msg):
+        runner.run(_toy_loop(tmp_path / "b", 5, interrupt_at=3, ckpt_every=10), _init())
+    assert Checkpointer(tmp_path / "b" / "ckpt").latest_step() == 3
+    resumed, rows = runner.run(_toy_loop(tmp_path / "b", 5, ckpt_every=10), _init(), resume=True)
+    np.testing.assert_array_equal(full["w"], resumed["w"])
+    assert [r["epoch"] for r in rows] == [1, 2, 3, 4, 5]
 
 
 def test_nan_stops_with_step_and_checkpoint(tmp_path):

@@ -178,13 +178,16 @@ def main(argv: list[str] | None = None) -> int:
     if cmd not in COMMANDS:
         print(f"error: unknown command {cmd!r}; valid commands: {', '.join(COMMANDS)}", file=sys.stderr)
         return 2
-    from upq_jax.runner import TrainingDiverged
+    from upq_jax.runner import Interrupted, TrainingDiverged
 
     handlers = {"tasks": _tasks, "data": _data, "bench": _bench}
     try:
         if cmd in handlers:
             return handlers[cmd](rest)
         return _pipeline(cmd, rest)
+    except Interrupted as e:
+        print(f"stopped: {e}", file=sys.stderr)
+        return 130
     except (ValueError, FileNotFoundError, ImportError, TrainingDiverged) as e:
         print(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
         return 2

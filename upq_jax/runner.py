@@ -2,9 +2,10 @@
 
 Each epoch is one call of a jitted function (inside: one `lax.scan`); between epochs this loop
 checks for non-finite metrics, evaluates, appends a metrics row (JSON lines, rewritten
-atomically), checkpoints, and shows progress with an ETA. Resuming restores the latest
-checkpoint and continues; per-epoch keys are derived from the epoch index, so a resumed run
-ends with the same parameters as an uninterrupted one.
+atomically), checkpoints, and shows progress with an ETA. Ctrl-C checkpoints the last finished
+epoch and stops (`Interrupted`). Resuming restores the latest checkpoint and continues;
+per-epoch keys are derived from the epoch index, so a resumed run ends with the same
+parameters as an uninterrupted one.
 
 An epoch may also evaluate the state it starts from (fine-tuning plays those episodes during
 its collection): it returns them under ``metrics["prior_eval"]``, and they are merged into
@@ -27,6 +28,10 @@ from upq_jax.checkpoint import Checkpointer, read_jsonl, write_jsonl
 
 class TrainingDiverged(RuntimeError):
     """A loss or metric became NaN/inf; the message names the step and the last checkpoint."""
+
+
+class Interrupted(RuntimeError):
+    """Ctrl-C (SIGINT) between or during epochs; the last finished epoch was checkpointed first."""
 
 
 @dataclasses.dataclass
@@ -78,6 +83,7 @@ def run(loop: EpochLoop, state, resume: bool = False):
     t0 = time.perf_counter() - (rows[-1].get("wall_s", 0.0) if rows else 0.0)  # wall time continues on resume
     bar = tqdm(total=loop.n_epochs, initial=start, desc=loop.name, unit="epoch",
                disable=not loop.progress, dynamic_ncols=True)
+    saved, finished = start, (start, state)  # finished: the last epoch whose row is recorded, and its state
     try:
         for epoch in range(start, loop.n_epochs):
             state, metrics = loop.epoch_fn(state, epoch)
@@ -102,11 +108,19 @@ def run(loop: EpochLoop, state, resume: bool = False):
                 row.update(loop.eval_fn(state, done))
             row["wall_s"] = time.perf_counter() - t0
             record(row)
+            finished = (done, state)
             if ckpt is not None and (done % loop.ckpt_every == 0 or done == loop.n_epochs):
-                last_ckpt = str(ckpt.save(done, state, {"epoch": done}))
+                last_ckpt, saved = str(ckpt.save(done, state, {"epoch": done})), done
             bar.update(1)
             if loop.postfix is not None:
                 bar.set_postfix(loop.postfix(rows), refresh=False)
+    except KeyboardInterrupt:
+        bar.close()
+        done, state = finished
+        if ckpt is not None and done > saved:
+            last_ckpt = str(ckpt.save(done, state, {"epoch": done}))
+        raise Interrupted(f"{loop.name}: interrupted after {done} of {loop.n_epochs} epochs; last checkpoint: "
+                          f"{last_ckpt}; run the same command again to resume") from None
     finally:
         bar.close()
     return state, rows
