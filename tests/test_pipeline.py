@@ -1,6 +1,7 @@
 """End to end through the CLI (preset `test`): results folder, caching, resume, user errors."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -54,9 +55,15 @@ def test_run_end_to_end_then_cached(tmp_path, monkeypatch, capsys):
     assert rc == 0 and "[pretrain] done already" in cap.out and "[finetune] done already" in cap.out
 
 
-def interrupt_then_resume(module, args, monkeypatch, capsys):
-    """Run `args` with every epoch function from `module.make_epoch_fn` failing on the 3rd
-    epoch call overall (the machine went away during epoch 3), then run `args` again."""
+class MachineLost(Exception):
+    """Stands for the process dying mid-epoch (no handler runs, nothing is saved)."""
+
+
+def interrupt_then_resume(module, args, monkeypatch, capsys, how):
+    """Run `args` with every epoch function from `module.make_epoch_fn` stopping on the 3rd
+    epoch call overall, then run `args` again. how: "kill" (the process dies in epoch 3: the
+    run resumes from its last periodic checkpoint) or "ctrl-c" (SIGINT in epoch 3: the run
+    checkpoints epoch 2, says so in one line and exits 130)."""
     real, calls = module.make_epoch_fn, []
 
     def flaky(*a, **k):
@@ -65,23 +72,31 @@ def interrupt_then_resume(module, args, monkeypatch, capsys):
         def wrapped(*args):
             calls.append(1)
             if len(calls) == 3:
-                raise KeyboardInterrupt
+                raise MachineLost if how == "kill" else KeyboardInterrupt
             return fn(*args)
 
         return wrapped
 
     monkeypatch.setattr(module, "make_epoch_fn", flaky)
-    with pytest.raises(KeyboardInterrupt):
-        cli.main(args)
+    if how == "kill":
+        with pytest.raises(MachineLost):
+            cli.main(args)
+    else:
+        rc, cap = run(args, capsys)
+        err = cap.err.strip().splitlines()
+        assert rc == 130 and len(err) == 1, cap.err
+        assert re.search(r"^stopped: \w+: interrupted after 2 of \d+ epochs; last checkpoint: \S+/ckpt/2; run the "
+                         r"same command again to resume$", err[0]), err[0]
     monkeypatch.setattr(module, "make_epoch_fn", real)
     return run(args, capsys)
 
 
-def test_interrupted_pretrain_resumes_to_same_parameters(tmp_path, hopper_file, monkeypatch, capsys):
+@pytest.mark.parametrize("how", ["kill", "ctrl-c"])
+def test_interrupted_pretrain_resumes_to_same_parameters(tmp_path, hopper_file, monkeypatch, capsys, how):
     base = ["pretrain", "--task", "hopper-medium", "--preset", "test", "--data.dataset", str(hopper_file),
-            "--no-progress", "--pretrain.epochs", "3"]
+            "--no-progress", "--pretrain.epochs", "3", "--pretrain.ckpt-every", "1" if how == "kill" else "10"]
     assert run(base + ["--out", str(tmp_path / "a")])[0] == 0
-    rc, cap = interrupt_then_resume(P, base + ["--out", str(tmp_path / "b")], monkeypatch, capsys)
+    rc, cap = interrupt_then_resume(P, base + ["--out", str(tmp_path / "b")], monkeypatch, capsys, how)
     assert rc == 0 and "resuming" in cap.out
     _, pa, _ = P.load_ensemble(tmp_path / "a" / "pretrain" / "ensemble.msgpack")
     _, pb, _ = P.load_ensemble(tmp_path / "b" / "pretrain" / "ensemble.msgpack")
@@ -89,15 +104,16 @@ def test_interrupted_pretrain_resumes_to_same_parameters(tmp_path, hopper_file, 
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
-def test_interrupted_finetune_resumes_to_same_metrics(tmp_path, hopper_file, monkeypatch, capsys):
+@pytest.mark.parametrize("how", ["kill", "ctrl-c"])
+def test_interrupted_finetune_resumes_to_same_metrics(tmp_path, hopper_file, monkeypatch, capsys, how):
     """Evaluations ride in the next epoch's collection; a run cut during epoch 3 and resumed
     writes the same metrics rows (returns included) as an uninterrupted one."""
     from upq_jax import finetune as F
 
     base = ["finetune", "--task", "hopper-medium", "--preset", "test", "--data.dataset", str(hopper_file),
-            "--no-progress", "--finetune.epochs", "4"]
+            "--no-progress", "--finetune.epochs", "4", "--finetune.ckpt-every", "1" if how == "kill" else "10"]
     assert run(base + ["--out", str(tmp_path / "a")])[0] == 0
-    rc, cap = interrupt_then_resume(F, base + ["--out", str(tmp_path / "b")], monkeypatch, capsys)
+    rc, cap = interrupt_then_resume(F, base + ["--out", str(tmp_path / "b")], monkeypatch, capsys, how)
     assert rc == 0 and "resuming" in cap.out
     rows = {k: [json.loads(x) for x in (tmp_path / k / "finetune" / "metrics.jsonl").read_text().splitlines()]
             for k in ("a", "b")}
