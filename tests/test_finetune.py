@@ -1,5 +1,7 @@
 """Fine-tuning loop: a sweep equals separate runs; resume equals an uninterrupted run."""
 
+from concurrent.futures import ThreadPoolExecutor
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -78,11 +80,30 @@ def test_eval_during_collection_equals_separate_eval(max_steps):
     hps, ek = pytree.stack([hp(0.1), hp(0.0)]), jax.random.split(jax.random.key(6), 2)
     fused, m = F.make_epoch_fn(env, loop, evaluate=True)(st, hps, OFF, 1, ek)
     plain, mp = F.make_epoch_fn(env, loop)(st, hps, OFF, 1)
-    np.testing.assert_allclose(m["eval_return"], F.make_eval_fn(env, 2)(st, ek), rtol=1e-5)
+    np.testing.assert_allclose(m["eval_return"], F.make_eval_fn(env, SPEC, 2)(st.agent.actor, ek), rtol=1e-5)
     for a, b in zip(arrays(fused.replace(env=None)), arrays(plain.replace(env=None)), strict=True):
         np.testing.assert_array_equal(a, b)
     np.testing.assert_array_equal(fused.env.physics.rows, plain.env.physics.rows)
     np.testing.assert_array_equal(m["train_return_sum"], mp["train_return_sum"])
+
+
+def test_host_eval_in_a_worker_thread_equals_device_eval():
+    """eval_on="host": the evaluation runs in a worker thread while an epoch trains; both results
+    are those of running each alone."""
+    env = make_env("hopper", "mujoco", max_episode_steps=30)
+    loop = F.LoopConfig(env_steps=20, updates=5, batch_size=32, density_batch_size=32, eval_episodes=2)
+    st = F.init_runs(jax.random.split(jax.random.key(5), 2), AGENT, OFF, env, loop, capacity=100,
+                     density_hidden=(32, 32))
+    hps, ek = pytree.stack([hp(0.1), hp(0.0)]), jax.random.split(jax.random.key(6), 2)
+    epoch = F.make_epoch_fn(env, loop)
+    with ThreadPoolExecutor(1) as worker:
+        pending = worker.submit(lambda: np.asarray(F.host_eval(env, SPEC, 2, st.agent.actor, ek)))
+        beside, _ = epoch(st, hps, OFF, 1)
+        host = pending.result()
+    np.testing.assert_array_equal(host, F.make_eval_fn(env, SPEC, 2)(st.agent.actor, ek))
+    alone, _ = epoch(st, hps, OFF, 1)
+    for a, b in zip(arrays(beside), arrays(alone), strict=True):
+        np.testing.assert_array_equal(a, b)
 
 
 @pytest.mark.parametrize("deferred", [False, True])
@@ -93,7 +114,7 @@ def test_resume_equals_uninterrupted(tmp_path, deferred):
     keys = jax.random.split(jax.random.key(3), 2)
     hps = pytree.stack([hp(0.1), hp(0.0)])
     epoch_jit = F.make_epoch_fn(env, LOOP, evaluate=deferred)
-    evaluate = F.make_eval_fn(env, LOOP.eval_episodes)
+    evaluate = F.make_eval_fn(env, SPEC, LOOP.eval_episodes)
     eval_keys = lambda e: jax.random.split(jax.random.key(e), 2)  # noqa: E731
 
     def loop(folder, n):
@@ -106,7 +127,7 @@ def test_resume_equals_uninterrupted(tmp_path, deferred):
             return st, m
 
         def ev(st, e):
-            return {"return": np.asarray(evaluate(st, eval_keys(e))).mean(1)}
+            return {"return": np.asarray(evaluate(st.agent.actor, eval_keys(e))).mean(1)}
 
         return runner.EpochLoop("ft", n, LOOP.updates, epoch, ev, eval_every=1, eval_initial=True,
                                 deferred_eval=deferred, checkpointer=Checkpointer(folder),
@@ -126,5 +147,5 @@ def test_resume_equals_uninterrupted(tmp_path, deferred):
 
 def test_eval_returns_shape():
     st = F.init_runs(jax.random.split(jax.random.key(4), 2), AGENT, OFF, ENV, LOOP, capacity=100)
-    ret = F.make_eval_fn(ENV, 3)(st, jax.random.split(jax.random.key(0), 2))
+    ret = F.make_eval_fn(ENV, SPEC, 3)(st.agent.actor, jax.random.split(jax.random.key(0), 2))
     assert ret.shape == (2, 3) and np.all(np.isfinite(np.asarray(ret)))

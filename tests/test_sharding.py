@@ -28,8 +28,8 @@ SCRIPT = textwrap.dedent('''
     for x, y in zip(arrays(a.replace(env=None)), arrays(b.replace(env=None)), strict=True):
         np.testing.assert_allclose(x, y, rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(ma["eval_return"], mb["eval_return"], rtol=1e-4)
-    np.testing.assert_allclose(T.F.make_eval_fn(env, 2)(a, ev_keys),
-                               T.F.make_eval_fn(env, 2, mesh=mesh)(b, ev_keys), rtol=1e-4)
+    np.testing.assert_allclose(T.F.make_eval_fn(env, T.SPEC, 2)(a.agent.actor, ev_keys),
+                               T.F.make_eval_fn(env, T.SPEC, 2, mesh=mesh)(b.agent.actor, ev_keys), rtol=1e-4)
     print("SHARDED-OK")
 ''')
 

@@ -11,6 +11,7 @@ import os
 import platform
 import time
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -140,11 +141,14 @@ def bench_pretrain(n_agents: tuple[int, ...] = (4,), steps: int = 1000, batch: i
 
 def bench_finetune(runs: tuple[int, ...] = (1, 16), env_name: str = "hopper", backend: str = "mujoco",
                    env_steps: int = 1000, updates: int = 1000, eval_episodes: int = 10,
-                   hidden=(256, 256), size: int = 1_000_000, epochs: int = 200, repeats: int = 2) -> list[dict]:
+                   hidden=(256, 256), size: int = 1_000_000, epochs: int = 200, repeats: int = 2,
+                   phases: tuple[str, ...] = ("collect", "train", "train_uniform")) -> list[dict]:
     """Seconds per fine-tuning epoch for R vmapped runs, split into env collection, learner
     (UPQ update, and the density net's share: balanced minus uniform sampling) and evaluation,
     and the projected wall time of `epochs` epochs as the pipeline runs them: each epoch
-    evaluates the policy it starts from during its collection (`epoch_eval_s`)."""
+    evaluates the policy it starts from, during its collection (`epoch_eval_s`, eval_on
+    "collect") or on the host CPU in a worker thread while it runs (`epoch_host_eval_s`,
+    eval_on "host"). `phases` picks the split's parts to time (the whole epoch always is)."""
     from upq_jax import density, upq
     from upq_jax import finetune as F
     from upq_jax.envs import make_env
@@ -164,10 +168,12 @@ def bench_finetune(runs: tuple[int, ...] = (1, 16), env_name: str = "hopper", ba
         eval_keys = jax.random.split(jax.random.key(3), r)
         rec = {"bench": "finetune", "runs": r, "env": env_name, "backend": backend, "env_steps": env_steps,
                "updates": updates, "eval_episodes": eval_episodes, "hidden": list(hidden)}
-        phases = {"collect": (loop, "collect", False), "train": (loop, "train", False),
-                  "train_uniform": (uniform, "train", False), "epoch": (loop, "epoch", False),
-                  "epoch_eval": (loop, "epoch", True)}
-        for name, (lc, phase, evaluate) in phases.items():
+        timed = {"collect": (loop, "collect", False), "train": (loop, "train", False),
+                 "train_uniform": (uniform, "train", False), "epoch": (loop, "epoch", False),
+                 "epoch_eval": (loop, "epoch", True)}
+        for name, (lc, phase, evaluate) in timed.items():
+            if name not in (*phases, "epoch", "epoch_eval"):
+                continue
             fn = F.make_epoch_fn(env, lc, phase, evaluate=evaluate)
             args = (eval_keys,) if evaluate else ()
             t0 = time.perf_counter()
@@ -176,13 +182,30 @@ def bench_finetune(runs: tuple[int, ...] = (1, 16), env_name: str = "hopper", ba
             rec[f"{name}_s"], _ = time_fn(lambda fn=fn, st=states_after, a=args: fn(st, hps, offline, 1, *a), repeats)
             if lc is loop:
                 states = states_after
-        ev = F.make_eval_fn(env, eval_episodes)
+        ev = F.make_eval_fn(env, spec, eval_episodes)
         t0 = time.perf_counter()
-        jax.block_until_ready(ev(states, eval_keys))
+        jax.block_until_ready(ev(states.agent.actor, eval_keys))
         rec["compile_eval_s"] = time.perf_counter() - t0
-        rec["eval_s"], _ = time_fn(lambda: ev(states, eval_keys), repeats)
-        rec["density_s"] = rec["train_s"] - rec["train_uniform_s"]
+        rec["eval_s"], _ = time_fn(lambda: ev(states.agent.actor, eval_keys), repeats)
+        # the pipeline's eval_on="host": the host CPU evaluates in a worker thread during the epoch
+        host = lambda: F.host_eval(env, spec, eval_episodes, states.agent.actor, eval_keys)  # noqa: E731
+        t0 = time.perf_counter()
+        jax.block_until_ready(host())
+        rec["compile_host_eval_s"] = time.perf_counter() - t0
+        rec["host_eval_s"], _ = time_fn(host, repeats)
+        epoch_fn = F.make_epoch_fn(env, loop, "epoch")
+        with ThreadPoolExecutor(1) as worker:
+            def epoch_beside_host_eval():
+                pending = worker.submit(lambda: jax.block_until_ready(host()))
+                out = jax.block_until_ready(epoch_fn(states, hps, offline, 1))
+                pending.result()
+                return out
+
+            rec["epoch_host_eval_s"], _ = time_fn(epoch_beside_host_eval, repeats)
+        if "train_s" in rec and "train_uniform_s" in rec:
+            rec["density_s"] = rec["train_s"] - rec["train_uniform_s"]
         rec["projected_run_minutes"] = epochs * rec["epoch_eval_s"] / 60
+        rec["projected_run_minutes_host_eval"] = epochs * rec["epoch_host_eval_s"] / 60
         rec["projected_run_minutes_separate_eval"] = epochs * (rec["epoch_s"] + rec["eval_s"]) / 60
         rec.update(device_info())
         records.append(rec)

@@ -85,6 +85,10 @@ class FinetuneConfig:
     """evaluate after every k epochs and the last (played during the next epoch's collection)"""
     eval_episodes: int = 10
     """episodes per evaluation (deterministic ensemble policy)"""
+    eval_on: Literal["auto", "collect", "host"] = "auto"
+    """where evaluations run: "collect" plays them in the collection scan on the training
+    device; "host" on the host CPU in a worker thread while the accelerator trains (fastest
+    on a GPU with the mujoco backend); "auto" picks host there and collect otherwise"""
     ckpt_every: int = 10
     backend: Backend = "mujoco"
     """environment backend for collection and evaluation"""
@@ -148,8 +152,16 @@ def to_dict(cfg) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
 
 
+UNHASHED = ("eval_on",)
+"""fields that change neither the learning nor any stored result's meaning: a stage resumes
+under a new value (the fingerprint ignores them)"""
+
+
 def fingerprint(*parts) -> str:
     """A short stable hash of configs and plain values (what makes a cached stage reusable)."""
-    blob = json.dumps([to_dict(p) if dataclasses.is_dataclass(p) else p for p in parts],
+    def hashed(p):
+        return {k: v for k, v in to_dict(p).items() if k not in UNHASHED}
+
+    blob = json.dumps([hashed(p) if dataclasses.is_dataclass(p) else p for p in parts],
                       sort_keys=True, default=str)
     return hashlib.sha256(blob.encode()).hexdigest()[:16]

@@ -7,7 +7,8 @@ of `updates` steps, each of which samples a batch (balanced / uniform / symmetri
 the sampled priorities from the density-ratio net (balanced mode), takes one density-net step
 and one UPQ step (`upq.update`; beta = 0 is Off2OnRL). This is the official Off2OnRL order:
 collect an epoch of experience, then train on it. The evaluation of the policy an epoch starts
-from can ride along in its collection scan (`make_epoch_fn(..., evaluate=True)`).
+from can ride along in its collection scan (`make_epoch_fn(..., evaluate=True)`), or run on
+the host CPU while the accelerator trains (`host_eval`, C MuJoCo backend).
 
 The offline dataset is not part of the per-run state: it is passed to the epoch once and
 shared (unbatched) by every run, so a sweep holds one copy of it.
@@ -227,14 +228,23 @@ def make_epoch_fn(env, loop: LoopConfig, phase: str = "epoch", mesh=None, evalua
 
 
 @functools.lru_cache(maxsize=32)
-def make_eval_fn(env, num_episodes: int, mesh=None):
-    """jitted ``(states [R], keys [R]) -> returns [R, E]`` of the deterministic ensemble policy tanh(mu_E)."""
+def make_eval_fn(env, spec, num_episodes: int, mesh=None):
+    """jitted ``(actor [R, N, ...], keys [R]) -> returns [R, E]`` of the deterministic ensemble
+    policy tanh(mu_E); `spec` is the agents' `AgentSpec`. It runs where its inputs are: actor
+    and keys put on the host CPU evaluate there (`host_eval`), beside the accelerator's work."""
 
-    def evaluate(states: FinetuneState, keys):
-        spec = states.agent.config.spec
-        act = lambda actor, obs: deterministic_ensemble_action(spec.actor_apply, actor, obs)
-        return many_episode_returns(env, act, states.agent.actor, keys, num_episodes)
+    def evaluate(actor, keys):
+        act = lambda a, obs: deterministic_ensemble_action(spec.actor_apply, a, obs)
+        return many_episode_returns(env, act, actor, keys, num_episodes)
 
     if mesh is not None:
         evaluate = shard_runs(evaluate, mesh, (True, True), n_out=1)
     return jax.jit(evaluate)
+
+
+def host_eval(env, spec, num_episodes: int, actor, keys):
+    """`make_eval_fn` on the host CPU: copies actor [R, N, ...] and keys [R] there and returns the
+    (asynchronously dispatched) returns [R, E]. With the C MuJoCo backend no step of it touches
+    the accelerator, so a worker thread can run it while the accelerator trains."""
+    cpu = jax.devices("cpu")[0]
+    return make_eval_fn(env, spec, num_episodes)(jax.device_put(actor, cpu), jax.device_put(keys, cpu))

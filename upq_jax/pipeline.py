@@ -20,6 +20,7 @@ import json
 import os
 import shutil
 from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import jax
@@ -257,12 +258,15 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
     mesh = default_mesh(len(runs))
     train_fn = F.make_epoch_fn(env, loop_cfg, mesh=mesh)
     train_eval_fn = F.make_epoch_fn(env, loop_cfg, mesh=mesh, evaluate=True)
-    eval_fn = F.make_eval_fn(env, cfg.eval_episodes, mesh=mesh)
+    eval_fn = F.make_eval_fn(env, spec, cfg.eval_episodes, mesh=mesh)
+    eval_on = eval_site(cfg)
+    worker = ThreadPoolExecutor(1, thread_name_prefix="host-eval") if eval_on == "host" else None
     env_name = parse_task(st.task)[0]
     where = f"{mesh.size} devices" if mesh is not None else f"1 {jax.default_backend()} device"
     log(f"[finetune] {len(runs)} runs (betas {list(cfg.betas)} x {cfg.seeds} seeds; runs of one seed share "
         f"its random stream) x {cfg.epochs} epochs of {cfg.env_steps_per_epoch} env steps, "
-        f"sampling={cfg.sampling}, backend={cfg.backend}, on {where}")
+        f"sampling={cfg.sampling}, backend={cfg.backend}, on {where}; evaluation on the "
+        + ("host CPU, beside training" if eval_on == "host" else "training device, during collection"))
 
     def eval_keys(e):
         return jax.random.split(jax.random.fold_in(k_eval, e), len(runs))
@@ -277,7 +281,13 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
         # the policy after e epochs is evaluated while epoch e + 1 collects with it
         n_chunks = cfg.first_epoch_multiplier if e == 0 else 1
         start_steps = states.env_steps
-        if e % cfg.eval_every == 0:
+        due = e % cfg.eval_every == 0
+        if due and worker is not None:
+            pending = worker.submit(lambda a, k: np.asarray(F.host_eval(env, spec, cfg.eval_episodes, a, k)),
+                                    states.agent.actor, eval_keys(e))
+            states, m = train_fn(states, hps, offline, n_chunks)
+            m = {**m, "eval_return": pending.result()}
+        elif due:
             states, m = train_eval_fn(states, hps, offline, n_chunks, eval_keys(e))
         else:
             states, m = train_fn(states, hps, offline, n_chunks)
@@ -292,7 +302,7 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
         return states, m
 
     def evaluate(states, e):
-        return eval_row(eval_fn(states, eval_keys(e)), states.env_steps)
+        return eval_row(eval_fn(states.agent.actor, eval_keys(e)), states.env_steps)
 
     loop = runner.EpochLoop(
         name="finetune", n_epochs=cfg.epochs, steps_per_epoch=cfg.updates_per_epoch, epoch_fn=epoch,
@@ -301,10 +311,21 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
         metrics_path=d / "metrics.jsonl", progress=st.progress,
         postfix=lambda rows: _latest(rows, ("return",), "{:.0f}"),
     )
-    states, rows = runner.run(loop, states, resume=True)
+    try:
+        states, rows = runner.run(loop, states, resume=True)
+    finally:
+        if worker is not None:
+            worker.shutdown(cancel_futures=True)
     write_json(d / "done.json", {"fingerprint": fp, "runs": runs, "device": jax.devices()[0].device_kind,
                                  "wall_s": rows[-1]["wall_s"] if rows else 0.0})
     return d
+
+
+def eval_site(cfg: C.FinetuneConfig) -> str:
+    """Where fine-tuning evaluates: "host" (CPU worker thread beside the accelerator) or "collect"."""
+    if cfg.eval_on != "auto":
+        return cfg.eval_on
+    return "host" if cfg.backend == "mujoco" and jax.default_backend() != "cpu" else "collect"
 
 
 def _latest(rows: list[dict], keys: tuple[str, ...], fmt: str) -> dict:
@@ -323,7 +344,7 @@ def _file_stamp(path: Path) -> str:
 
 
 # ----------------------------------------------------------------------------- report
-_NOT_TRAINING = {"eval_every", "ckpt_every", "backend"}  # fields that leave the learning unchanged
+_NOT_TRAINING = {"eval_every", "ckpt_every", "backend", "eval_on"}  # fields that leave the learning unchanged
 
 
 def overrides(out: Path, preset: str) -> dict[str, object]:
