@@ -1,12 +1,14 @@
 """The epoch loop: resume gives the same result as an uninterrupted run; NaN stops with a clear message."""
 
+import json
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from upq_jax import runner
-from upq_jax.checkpoint import Checkpointer, load_params, read_jsonl, save_params, write_atomic
+from upq_jax.checkpoint import Checkpointer, MetricsFile, load_params, read_jsonl, save_params, write_atomic
 
 
 def _toy_loop(tmp_path, n_epochs, poison_at=None, interrupt_at=None, ckpt_every=1):
@@ -70,3 +72,13 @@ def test_params_file_round_trip_and_errors(tmp_path):
     write_atomic(tmp_path / "bad.msgpack", b"\x00garbage")
     with pytest.raises(ValueError, match="not a valid upq_jax parameter file"):
         load_params(tmp_path / "bad.msgpack")
+
+
+def test_metrics_file_equals_a_full_rewrite_as_rows_grow_and_merge(tmp_path):
+    f, rows = MetricsFile(tmp_path / "m.jsonl"), []
+    for e in range(12):
+        if rows:
+            rows[-1].update({"return": [float(e), 2.5]})  # an evaluation merged into the row before
+        rows.append({"epoch": e + 1, "loss": np.float32(e) / 3})
+        f.write(rows)
+        assert read_jsonl(tmp_path / "m.jsonl") == json.loads(json.dumps(rows, default=float))

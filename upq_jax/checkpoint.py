@@ -109,9 +109,22 @@ def write_json(path: str | os.PathLike, obj) -> Path:
     return write_atomic(path, json.dumps(obj, indent=2, default=_jsonable) + "\n")
 
 
-def write_jsonl(path: str | os.PathLike, rows: list[dict]) -> Path:
-    """Rewrite a whole JSON-lines file atomically (metrics files are small)."""
-    return write_atomic(path, "".join(json.dumps(r, default=_jsonable) + "\n" for r in rows))
+class MetricsFile:
+    """A JSON-lines file of a growing list of rows, rewritten atomically on every `write`.
+
+    Only the last `tail` rows are serialised again (an epoch loop changes nothing older: it
+    appends a row and may merge an evaluation into the one before), so a write costs the
+    same JSON work at row 1000 as at row 1 (serialising all of 1000 pretraining rows took 26 ms
+    per epoch on the CPU machine).
+    """
+
+    def __init__(self, path: str | os.PathLike, tail: int = 3):
+        self.path, self.tail, self._lines = Path(path), tail, []
+
+    def write(self, rows: list[dict]) -> Path:
+        keep = min(len(self._lines), max(len(rows) - self.tail, 0))
+        self._lines[keep:] = [json.dumps(r, default=_jsonable) + "\n" for r in rows[keep:]]
+        return write_atomic(self.path, "".join(self._lines))
 
 
 def read_jsonl(path: str | os.PathLike) -> list[dict]:

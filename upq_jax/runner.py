@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from upq_jax.checkpoint import Checkpointer, read_jsonl, write_jsonl
+from upq_jax.checkpoint import Checkpointer, MetricsFile, read_jsonl
 
 
 class TrainingDiverged(RuntimeError):
@@ -72,10 +72,12 @@ def run(loop: EpochLoop, state, resume: bool = False):
         rows = [r for r in read_jsonl(loop.metrics_path) if r["epoch"] <= start] if loop.metrics_path else []
     last_ckpt = str(ckpt.path(start)) if (ckpt is not None and start > 0) else "none"
 
+    metrics_file = MetricsFile(loop.metrics_path) if loop.metrics_path is not None else None
+
     def record(row):
         rows.append(row)
-        if loop.metrics_path is not None:
-            write_jsonl(loop.metrics_path, rows)
+        if metrics_file is not None:
+            metrics_file.write(rows)
 
     if loop.eval_initial and start == 0 and loop.eval_fn is not None and not loop.deferred_eval:
         record({"epoch": 0, **loop.eval_fn(state, 0), "wall_s": 0.0})
