@@ -98,3 +98,26 @@ def test_cql_gap_opens_on_good_policy_data():
     q_rand = np.asarray(m["q_random"][-50:]).mean()
     assert np.all(np.isfinite(np.asarray(m["critic_loss"])))
     assert q_data - q_rand > 1.0, (q_data, q_rand)
+
+
+def test_pretrain_eval_in_one_batch_equals_each_policy_alone():
+    """The (N + 1) E evaluation episodes step in one env batch; each agent's and the ensemble's
+    returns equal those of rolling each deterministic policy out on its own."""
+    from upq_jax import pretrain
+    from upq_jax.envs import make_env
+    from upq_jax.evaluate import episode_returns
+
+    env = make_env("hopper", "mujoco", max_episode_steps=40)
+    spec = AgentSpec(env.obs_dim, env.action_dim, (32, 32))
+    states = pretrain.init_agents(jax.random.key(0), cql.CQLConfig(spec), 3)
+    key = jax.random.key(1)
+    agent_ret, ens_ret = pretrain.make_eval_fn(env, 2)(states, key)
+    k_agents, k_ens = jax.random.split(key)
+    for i, k in enumerate(jax.random.split(k_agents, 3)):
+        actor_i = jax.tree.map(lambda x, i=i: x[i], states.actor)
+        alone, _ = episode_returns(env, lambda p, o: jnp.tanh(spec.actor_apply(p, o)[0]), actor_i, k, 2)
+        np.testing.assert_allclose(agent_ret[i], alone, rtol=1e-5)
+    mean_mu = lambda p, o: jnp.tanh(jnp.mean(jax.vmap(spec.actor_apply, in_axes=(0, None))(p, o)[0], 0))  # noqa: E731
+    alone, _ = episode_returns(env, mean_mu, states.actor, k_ens, 2)
+    np.testing.assert_allclose(ens_ret, alone, rtol=1e-5)
+    assert agent_ret.shape == (3, 2) and ens_ret.shape == (2,)

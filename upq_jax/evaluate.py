@@ -20,7 +20,12 @@ def episode_returns(
     Returns (returns [E] float32, lengths [E] int32); each episode is counted once, from its
     reset to its first end (the auto-reset episodes that follow are ignored).
     """
-    state = env.reset(key, num_episodes)
+    return rollout_returns(env, act_fn, params, env.reset(key, num_episodes))
+
+
+def rollout_returns(env, act_fn: Callable, params, state) -> tuple[jax.Array, jax.Array]:
+    """`episode_returns` from given fresh episodes: an `EnvState` [E] -> (returns [E], lengths [E])."""
+    num_episodes = state.obs.shape[0]
 
     def body(carry, _):
         state, ret, length, alive = carry

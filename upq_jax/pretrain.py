@@ -16,7 +16,7 @@ from upq_jax import cql
 from upq_jax.checkpoint import load_params, save_params
 from upq_jax.data.dataset import Dataset, sample
 from upq_jax.ensemble import deterministic_ensemble_action
-from upq_jax.evaluate import episode_returns, many_episode_returns
+from upq_jax.evaluate import rollout_returns
 from upq_jax.networks import AgentSpec
 from upq_jax.sharding import shard_runs
 
@@ -52,17 +52,24 @@ def make_eval_fn(env, num_episodes: int):
     """jitted ``(states [N], key) -> (agent returns [N, E], ensemble returns [E])``.
 
     Deterministic policies: tanh(mu_i) for each agent, tanh(mu_E) for the ensemble (Eq. 2).
+    All (N + 1) E episodes step together in one batched env (one host callback per step).
     """
 
     def evaluate(states: cql.CQLState, key):
         spec = states.config.spec
-        single = lambda p, obs: jnp.tanh(spec.actor_apply(p, obs)[0])
-        ens = lambda p, obs: deterministic_ensemble_action(spec.actor_apply, p, obs)
+        n, e = jax.tree.leaves(states.actor)[0].shape[0], num_episodes
         k_agents, k_ens = jax.random.split(key)
-        n = jax.tree.leaves(states.actor)[0].shape[0]
-        agent_ret = many_episode_returns(env, single, states.actor, jax.random.split(k_agents, n), num_episodes)
-        ens_ret, _ = episode_returns(env, ens, states.actor, k_ens, num_episodes)
-        return agent_ret, ens_ret
+        per_agent = jax.vmap(lambda k: env.reset(k, e))(jax.random.split(k_agents, n))  # [N, E, ...]
+        start = jax.tree.map(lambda a, b: jnp.concatenate([a.reshape((n * e,) + a.shape[2:]), b]),
+                             per_agent, env.reset(k_ens, e))
+
+        def act(actor, obs):  # obs [(N + 1) E, O]: agent i's E envs, then the ensemble's
+            mu = jax.vmap(lambda p, o: spec.actor_apply(p, o)[0])(actor, obs[: n * e].reshape(n, e, -1))
+            ens = deterministic_ensemble_action(spec.actor_apply, actor, obs[n * e :])
+            return jnp.concatenate([jnp.tanh(mu).reshape(n * e, -1), ens])
+
+        ret, _ = rollout_returns(env, act, states.actor, start)
+        return ret[: n * e].reshape(n, e), ret[n * e :]
 
     return jax.jit(evaluate)
 
