@@ -187,3 +187,25 @@ def test_results_folder_guards(tmp_path, hopper_file, capsys):
     blocker.write_text("")  # a folder cannot be made inside a file (holds even for root)
     rc, cap = run(["run", "--task", "hopper-medium", "--preset", "test", "--out", str(blocker / "x")], capsys)
     assert rc == 2 and "not writable" in cap.err and len(cap.err.strip().splitlines()) == 1
+
+
+def test_eval_site_choices(monkeypatch):
+    import dataclasses
+
+    from upq_jax import config as C
+    from upq_jax import pipeline as P_
+
+    cfg = C.preset("paper")[2]
+    assert P_.eval_site(cfg) == "collect"  # auto on a CPU-only machine
+    assert P_.eval_site(dataclasses.replace(cfg, eval_on="host")) == "host"
+    monkeypatch.setattr(P_.jax, "default_backend", lambda: "gpu")
+    assert P_.eval_site(cfg) == "host"  # auto beside an accelerator, C MuJoCo backend
+    assert P_.eval_site(dataclasses.replace(cfg, backend="mjx")) == "collect"
+
+    def no_cpu(*a):
+        raise RuntimeError("Unknown backend: 'cpu' requested")
+
+    monkeypatch.setattr(P_.jax, "devices", no_cpu)
+    assert P_.eval_site(cfg) == "collect"
+    with pytest.raises(ValueError, match="needs JAX's cpu platform"):
+        P_.eval_site(dataclasses.replace(cfg, eval_on="host"))

@@ -323,9 +323,17 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
 
 def eval_site(cfg: C.FinetuneConfig) -> str:
     """Where fine-tuning evaluates: "host" (CPU worker thread beside the accelerator) or "collect"."""
+    try:
+        jax.devices("cpu")
+        host_ok = True
+    except RuntimeError:  # JAX_PLATFORMS names no cpu platform
+        host_ok = False
+    if cfg.eval_on == "host" and not host_ok:
+        raise ValueError("--finetune.eval-on host needs JAX's cpu platform, which JAX_PLATFORMS leaves out; "
+                         "add cpu to it or use --finetune.eval-on collect")
     if cfg.eval_on != "auto":
         return cfg.eval_on
-    return "host" if cfg.backend == "mujoco" and jax.default_backend() != "cpu" else "collect"
+    return "host" if host_ok and cfg.backend == "mujoco" and jax.default_backend() != "cpu" else "collect"
 
 
 def _latest(rows: list[dict], keys: tuple[str, ...], fmt: str) -> dict:
