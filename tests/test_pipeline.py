@@ -201,6 +201,8 @@ def test_eval_site_choices(monkeypatch):
     monkeypatch.setattr(P_.jax, "default_backend", lambda: "gpu")
     assert P_.eval_site(cfg) == "host"  # auto beside an accelerator, C MuJoCo backend
     assert P_.eval_site(dataclasses.replace(cfg, backend="mjx")) == "collect"
+    with pytest.raises(ValueError, match="needs --finetune.backend mujoco"):
+        P_.eval_site(dataclasses.replace(cfg, backend="mjx", eval_on="host"))
 
     def no_cpu(*a):
         raise RuntimeError("Unknown backend: 'cpu' requested")

@@ -87,8 +87,8 @@ class FinetuneConfig:
     """episodes per evaluation (deterministic ensemble policy)"""
     eval_on: Literal["auto", "collect", "host"] = "auto"
     """where evaluations run: "collect" plays them in the collection scan on the training
-    device; "host" on the host CPU in a worker thread while the accelerator trains (fastest
-    on a GPU with the mujoco backend); "auto" picks host there and collect otherwise"""
+    device; "host" on the host CPU in a worker thread while the accelerator trains (mujoco
+    backend only; fastest on a GPU); "auto" picks host there and collect otherwise"""
     ckpt_every: int = 10
     backend: Backend = "mujoco"
     """environment backend for collection and evaluation"""

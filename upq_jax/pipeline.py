@@ -328,6 +328,9 @@ def eval_site(cfg: C.FinetuneConfig) -> str:
         host_ok = True
     except RuntimeError:  # JAX_PLATFORMS names no cpu platform
         host_ok = False
+    if cfg.eval_on == "host" and cfg.backend != "mujoco":
+        raise ValueError(f"--finetune.eval-on host needs --finetune.backend mujoco (the host steps C MuJoCo), "
+                         f"got {cfg.backend}; use --finetune.eval-on collect")
     if cfg.eval_on == "host" and not host_ok:
         raise ValueError("--finetune.eval-on host needs JAX's cpu platform, which JAX_PLATFORMS leaves out; "
                          "add cpu to it or use --finetune.eval-on collect")
