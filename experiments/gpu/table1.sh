@@ -13,7 +13,9 @@
 # (default .runs/), carry it, and the next lease unpacks them before it starts (files already
 # on the machine are kept), so pretraining resumes from its checkpoint. Fine-tuning
 # checkpoints hold the replay buffers (hundreds of MB) and do not travel: a fine-tuning stage
-# restarts in a new lease, from the carried pretrained ensemble.
+# restarts in a new lease, from the carried pretrained ensemble. UPQ_JAX_COMMAND=pretrain
+# stops each task after pretraining (a call that could not finish a fine-tuning sweep wastes
+# nothing on one); the default, run, goes on to fine-tuning and the report.
 out=${1:?out dir}; secs=${2:?seconds}; shift 2
 tasks=()
 while [ $# -gt 0 ] && [ "$1" != "--" ]; do tasks+=("$1"); shift; done
@@ -24,7 +26,7 @@ for f in "$carry"/runs.tgz "$carry"/ckpt-*.tgz; do
   [ -e "$f" ] && tar -C "$runs" --skip-old-files -xzf "$f" && echo "[table1] unpacked $f"
 done
 for t in "${tasks[@]}"; do
-  timeout -s INT "$secs" python3 -m upq_jax run --task "$t" --out "$runs/$t/paper" "$@" >> "$out/$t.log" 2>&1 &
+  timeout -s INT "$secs" python3 -m upq_jax "${UPQ_JAX_COMMAND:-run}" --task "$t" --out "$runs/$t/paper" "$@" >> "$out/$t.log" 2>&1 &
 done
 wait
 for t in "${tasks[@]}"; do echo "=== $t"; tr '\r' '\n' < "$out/$t.log" | grep -v -i "warning\|settotalmass" | tail -n 4; done
