@@ -120,7 +120,9 @@ def run(loop: EpochLoop, state, resume: bool = False):
         bar.close()
         done, state = finished
         if ckpt is not None and done > saved:
-            last_ckpt = str(ckpt.save(done, state, {"epoch": done}))
+            if ckpt.latest_step() != done:  # else the Ctrl-C came just after a periodic save of it
+                ckpt.save(done, state, {"epoch": done})
+            last_ckpt = str(ckpt.path(done))
         raise Interrupted(f"{loop.name}: interrupted after {done} of {loop.n_epochs} epochs; last checkpoint: "
                           f"{last_ckpt}; run the same command again to resume") from None
     finally:
