@@ -85,7 +85,7 @@ def run(loop: EpochLoop, state, resume: bool = False):
     t0 = time.perf_counter() - (rows[-1].get("wall_s", 0.0) if rows else 0.0)  # wall time continues on resume
     bar = tqdm(total=loop.n_epochs, initial=start, desc=loop.name, unit="epoch",
                disable=not loop.progress, dynamic_ncols=True)
-    saved, finished = start, (start, state)  # finished: the last epoch whose row is recorded, and its state
+    finished = (start, state)  # the last epoch whose row is recorded, and its state
     try:
         for epoch in range(start, loop.n_epochs):
             state, metrics = loop.epoch_fn(state, epoch)
@@ -112,15 +112,14 @@ def run(loop: EpochLoop, state, resume: bool = False):
             record(row)
             finished = (done, state)
             if ckpt is not None and (done % loop.ckpt_every == 0 or done == loop.n_epochs):
-                last_ckpt, saved = str(ckpt.save(done, state, {"epoch": done})), done
+                last_ckpt = str(ckpt.save(done, state, {"epoch": done}))
             bar.update(1)
             if loop.postfix is not None:
                 bar.set_postfix(loop.postfix(rows), refresh=False)
     except KeyboardInterrupt:
-        bar.close()
         done, state = finished
-        if ckpt is not None and done > saved:
-            if ckpt.latest_step() != done:  # else the Ctrl-C came just after a periodic save of it
+        if ckpt is not None and done > 0:
+            if ckpt.latest_step() != done:  # not saved yet (periodically, or before a resume)
                 ckpt.save(done, state, {"epoch": done})
             last_ckpt = str(ckpt.path(done))
         raise Interrupted(f"{loop.name}: interrupted after {done} of {loop.n_epochs} epochs; last checkpoint: "
