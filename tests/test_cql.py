@@ -111,7 +111,7 @@ def test_pretrain_eval_in_one_batch_equals_each_policy_alone():
     spec = AgentSpec(env.obs_dim, env.action_dim, (32, 32))
     states = pretrain.init_agents(jax.random.key(0), cql.CQLConfig(spec), 3)
     key = jax.random.key(1)
-    agent_ret, ens_ret = pretrain.make_eval_fn(env, 2)(states, key)
+    agent_ret, ens_ret = pretrain.make_eval_fn(env, spec, 2)(states.actor, key)
     k_agents, k_ens = jax.random.split(key)
     for i, k in enumerate(jax.random.split(k_agents, 3)):
         actor_i = jax.tree.map(lambda x, i=i: x[i], states.actor)

@@ -98,6 +98,10 @@ def test_interrupted_pretrain_resumes_to_same_parameters(tmp_path, hopper_file, 
     assert run(base + ["--out", str(tmp_path / "a")])[0] == 0
     rc, cap = interrupt_then_resume(P, base + ["--out", str(tmp_path / "b")], monkeypatch, capsys, how)
     assert rc == 0 and "resuming" in cap.out
+    rows = {k: [json.loads(x) for x in (tmp_path / k / "pretrain" / "metrics.jsonl").read_text().splitlines()]
+            for k in ("a", "b")}
+    assert rows["a"] == [{**r, "wall_s": ra["wall_s"]} for r, ra in zip(rows["b"], rows["a"], strict=True)]
+    assert "return_ensemble" in rows["a"][1], "epoch 2's evaluation (made during epoch 3) is in its row"
     _, pa, _ = P.load_ensemble(tmp_path / "a" / "pretrain" / "ensemble.msgpack")
     _, pb, _ = P.load_ensemble(tmp_path / "b" / "pretrain" / "ensemble.msgpack")
     for x, y in zip(__import__("jax").tree.leaves(pa), __import__("jax").tree.leaves(pb), strict=True):
@@ -139,6 +143,26 @@ def test_finetune_eval_on_host_gives_the_rows_of_eval_during_collection(tmp_path
         assert a.get("critic_loss") == b.get("critic_loss")
     rc, cap = run(base + ["--out", str(tmp_path / "host"), "--finetune.eval-on", "collect"], capsys)
     assert rc == 0 and "[finetune] done already" in cap.out, "a finished stage must stay cached"
+
+
+def test_pretrain_eval_on_host_gives_the_rows_of_device_eval(tmp_path, hopper_file, capsys):
+    """--pretrain.eval-on host (a CPU worker thread beside the next epoch) and device: the same
+    rows, evaluations included; switching it does not invalidate the cached stage."""
+    base = ["pretrain", "--task", "hopper-medium", "--preset", "test", "--data.dataset", str(hopper_file),
+            "--no-progress", "--pretrain.epochs", "5"]
+    rows = {}
+    for where in ("device", "host"):
+        rc, cap = run(base + ["--out", str(tmp_path / where), "--pretrain.eval-on", where], capsys)
+        assert rc == 0 and ("host CPU" in cap.out) == (where == "host"), cap.out
+        lines = (tmp_path / where / "pretrain" / "metrics.jsonl").read_text().splitlines()
+        rows[where] = [{k: v for k, v in json.loads(x).items() if k != "wall_s"} for x in lines]
+    assert [sorted(r) for r in rows["host"]] == [sorted(r) for r in rows["device"]]
+    assert [r["epoch"] for r in rows["host"] if "return_ensemble" in r] == [2, 4, 5]
+    for a, b in zip(rows["device"], rows["host"], strict=True):
+        for k in a:
+            np.testing.assert_allclose(a[k], b[k], rtol=1e-5, err_msg=k)
+    rc, cap = run(base + ["--out", str(tmp_path / "host"), "--pretrain.eval-on", "device"], capsys)
+    assert rc == 0 and "[pretrain] done already" in cap.out, "a finished stage must stay cached"
 
 
 @pytest.mark.parametrize(
@@ -211,3 +235,7 @@ def test_eval_site_choices(monkeypatch):
     assert P_.eval_site(cfg) == "collect"
     with pytest.raises(ValueError, match="needs JAX's cpu platform"):
         P_.eval_site(dataclasses.replace(cfg, eval_on="host"))
+    pre = C.preset("paper")[1]  # pretraining's on-device choice is called "device"
+    assert P_.eval_site(pre) == "device"
+    with pytest.raises(ValueError, match="--pretrain.eval-on host needs JAX's cpu platform.*--pretrain.eval-on device"):
+        P_.eval_site(dataclasses.replace(pre, eval_on="host"))

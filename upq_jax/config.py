@@ -51,6 +51,11 @@ class PretrainConfig:
     critic_lr: float = 3e-4
     eval_every: int = 50
     eval_episodes: int = 10
+    eval_on: Literal["auto", "device", "host"] = "auto"
+    """where evaluations run: "device" on the training device between epochs; "host" on the
+    host CPU in a worker thread during the next epoch (mujoco backend only); "auto" picks host
+    beside an accelerator and device otherwise. Either way an evaluation's returns are written
+    into its epoch's row when the next epoch ends"""
     ckpt_every: int = 50
     backend: Backend = "mujoco"
     """environment backend for evaluation"""

@@ -51,3 +51,10 @@ def many_episode_returns(env, act_fn: Callable, params, keys: jax.Array, num_epi
     -> returns ``[R, E]`` (all R x E episodes step together in one batched env)."""
     ret, _ = jax.vmap(episode_returns, in_axes=(None, None, 0, 0, None))(env, act_fn, params, keys, num_episodes)
     return ret
+
+
+def on_host(fn: Callable, *args):
+    """``fn(*args)`` with the arguments copied to the host CPU, so that a jitted `fn` runs there
+    (asynchronously dispatched). With the C MuJoCo backend no step of an evaluation then touches
+    the accelerator, and a worker thread can run it while the accelerator trains."""
+    return fn(*jax.device_put(args, jax.devices("cpu")[0]))

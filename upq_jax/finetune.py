@@ -26,7 +26,7 @@ from flax import struct
 from upq_jax import density, replay, upq
 from upq_jax.distributions import tanh_gaussian_sample
 from upq_jax.ensemble import deterministic_ensemble_action, ensemble_policy
-from upq_jax.evaluate import many_episode_returns
+from upq_jax.evaluate import many_episode_returns, on_host
 from upq_jax.sharding import shard_runs
 from upq_jax.types import Transition
 
@@ -243,8 +243,6 @@ def make_eval_fn(env, spec, num_episodes: int, mesh=None):
 
 
 def host_eval(env, spec, num_episodes: int, actor, keys):
-    """`make_eval_fn` on the host CPU: copies actor [R, N, ...] and keys [R] there and returns the
-    (asynchronously dispatched) returns [R, E]. With the C MuJoCo backend no step of it touches
-    the accelerator, so a worker thread can run it while the accelerator trains."""
-    cpu = jax.devices("cpu")[0]
-    return make_eval_fn(env, spec, num_episodes)(jax.device_put(actor, cpu), jax.device_put(keys, cpu))
+    """`make_eval_fn` on the host CPU (`evaluate.on_host`): actor [R, N, ...], keys [R] -> the
+    (asynchronously dispatched) returns [R, E], computed beside the accelerator's work."""
+    return on_host(make_eval_fn(env, spec, num_episodes), actor, keys)

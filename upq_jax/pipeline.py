@@ -15,6 +15,7 @@ differs stops with an error unless ``force`` is set (then it and the stages afte
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import os
@@ -32,6 +33,7 @@ from upq_jax import finetune as F
 from upq_jax.checkpoint import Checkpointer, read_jsonl, write_json
 from upq_jax.data import Dataset, DatasetInfo, resolve_dataset
 from upq_jax.envs import make_env, normalized_score, parse_task
+from upq_jax.evaluate import on_host
 from upq_jax.networks import AgentSpec
 from upq_jax.paper import method_name
 from upq_jax.sharding import default_mesh
@@ -185,31 +187,47 @@ def stage_pretrain(st: Stages, dataset: Dataset, info: DatasetInfo, log: Log = p
     k_init, k_train, k_eval = jax.random.split(key, 3)
     states = pretrain.init_agents(k_init, ccfg, cfg.n_agents)
     epoch_fn = pretrain.make_epoch_fn(cfg.steps_per_epoch, cfg.batch_size, mesh=default_mesh(cfg.n_agents))
-    eval_fn = pretrain.make_eval_fn(env, cfg.eval_episodes)
+    eval_fn = pretrain.make_eval_fn(env, spec, cfg.eval_episodes)
+    site = eval_site(cfg)
     env_name = parse_task(st.task)[0]
     log(f"[pretrain] {cfg.n_agents} CQL agents x {cfg.epochs} epochs x {cfg.steps_per_epoch} updates "
-        f"on {info.n_transitions} transitions ({jax.default_backend()})")
+        f"on {info.n_transitions} transitions ({jax.default_backend()}); evaluation every {cfg.eval_every} "
+        f"epochs on the " + ("host CPU, beside training" if site == "host" else "training device"))
 
-    def epoch(states, e):
-        keys = jax.random.split(jax.random.fold_in(k_train, e), cfg.n_agents)
-        states, m = epoch_fn(states, keys, dataset, hp)
-        return states, {k: np.asarray(v) for k, v in m.items()}
-
-    def evaluate(states, e):
-        agent_ret, ens_ret = (np.asarray(x) for x in eval_fn(states, jax.random.fold_in(k_eval, e)))
+    def eval_row(returns):
+        agent_ret, ens_ret = (np.asarray(x) for x in returns)
         return {
             "return_agents": agent_ret.mean(1), "score_agents": normalized_score(env_name, agent_ret.mean(1)),
             "return_ensemble": float(ens_ret.mean()), "return_ensemble_std": float(ens_ret.std()),
             "score_ensemble": float(normalized_score(env_name, ens_ret.mean())),
         }
 
+    def evaluate(states, e):
+        return eval_row(eval_fn(states.actor, jax.random.fold_in(k_eval, e)))
+
+    def epoch(states, e):
+        # the agents after e epochs are evaluated beside (host) or before (device) epoch e + 1
+        due = e > 0 and e % cfg.eval_every == 0
+        if due and worker is not None:
+            prior = worker.submit(lambda a, k: eval_row(on_host(eval_fn, a, k)), states.actor,
+                                  jax.random.fold_in(k_eval, e))
+        elif due:
+            prior = evaluate(states, e)
+        keys = jax.random.split(jax.random.fold_in(k_train, e), cfg.n_agents)
+        states, m = epoch_fn(states, keys, dataset, hp)
+        m = {k: np.asarray(v) for k, v in m.items()}
+        if due:
+            m["prior_eval"] = prior.result() if worker is not None else prior
+        return states, m
+
     loop = runner.EpochLoop(
         name="pretrain", n_epochs=cfg.epochs, steps_per_epoch=cfg.steps_per_epoch, epoch_fn=epoch,
-        eval_fn=evaluate, eval_every=cfg.eval_every, checkpointer=Checkpointer(d / "ckpt"),
+        eval_fn=evaluate, eval_every=cfg.eval_every, deferred_eval=True, checkpointer=Checkpointer(d / "ckpt"),
         ckpt_every=cfg.ckpt_every, metrics_path=d / "metrics.jsonl", progress=st.progress,
         postfix=lambda rows: _latest(rows, ("critic_loss", "return_ensemble"), "{:.1f}"),
     )
-    states, rows = runner.run(loop, states, resume=True)
+    with host_worker(site) as worker:
+        states, rows = runner.run(loop, states, resume=True)
     pretrain.save_ensemble(ens_path, states, {"task": st.task, "dataset": _data_fingerprint(info)})
     last = next((r for r in reversed(rows) if "return_ensemble" in r), {})
     write_json(d / "done.json", {"fingerprint": fp, "final_eval": last})
@@ -260,7 +278,6 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
     train_eval_fn = F.make_epoch_fn(env, loop_cfg, mesh=mesh, evaluate=True)
     eval_fn = F.make_eval_fn(env, spec, cfg.eval_episodes, mesh=mesh)
     eval_on = eval_site(cfg)
-    worker = ThreadPoolExecutor(1, thread_name_prefix="host-eval") if eval_on == "host" else None
     env_name = parse_task(st.task)[0]
     where = f"{mesh.size} devices" if mesh is not None else f"1 {jax.default_backend()} device"
     log(f"[finetune] {len(runs)} runs (betas {list(cfg.betas)} x {cfg.seeds} seeds; runs of one seed share "
@@ -311,32 +328,42 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
         metrics_path=d / "metrics.jsonl", progress=st.progress,
         postfix=lambda rows: _latest(rows, ("return",), "{:.0f}"),
     )
-    try:
+    with host_worker(eval_on) as worker:
         states, rows = runner.run(loop, states, resume=True)
-    finally:
-        if worker is not None:
-            worker.shutdown(cancel_futures=True)
     write_json(d / "done.json", {"fingerprint": fp, "runs": runs, "device": jax.devices()[0].device_kind,
                                  "wall_s": rows[-1]["wall_s"] if rows else 0.0})
     return d
 
 
-def eval_site(cfg: C.FinetuneConfig) -> str:
-    """Where fine-tuning evaluates: "host" (CPU worker thread beside the accelerator) or "collect"."""
+def eval_site(cfg: C.PretrainConfig | C.FinetuneConfig) -> str:
+    """Where a stage evaluates: "host" (a CPU worker thread beside the accelerator) or on the
+    training device ("device" when pretraining, "collect" when fine-tuning)."""
+    stage, inline = ("finetune", "collect") if isinstance(cfg, C.FinetuneConfig) else ("pretrain", "device")
     try:
         jax.devices("cpu")
         host_ok = True
     except RuntimeError:  # JAX_PLATFORMS names no cpu platform
         host_ok = False
     if cfg.eval_on == "host" and cfg.backend != "mujoco":
-        raise ValueError(f"--finetune.eval-on host needs --finetune.backend mujoco (the host steps C MuJoCo), "
-                         f"got {cfg.backend}; use --finetune.eval-on collect")
+        raise ValueError(f"--{stage}.eval-on host needs --{stage}.backend mujoco (the host steps C MuJoCo), "
+                         f"got {cfg.backend}; use --{stage}.eval-on {inline}")
     if cfg.eval_on == "host" and not host_ok:
-        raise ValueError("--finetune.eval-on host needs JAX's cpu platform, which JAX_PLATFORMS leaves out; "
-                         "add cpu to it or use --finetune.eval-on collect")
+        raise ValueError(f"--{stage}.eval-on host needs JAX's cpu platform, which JAX_PLATFORMS leaves out; "
+                         f"add cpu to it or use --{stage}.eval-on {inline}")
     if cfg.eval_on != "auto":
         return cfg.eval_on
-    return "host" if host_ok and cfg.backend == "mujoco" and jax.default_backend() != "cpu" else "collect"
+    return "host" if host_ok and cfg.backend == "mujoco" and jax.default_backend() != "cpu" else inline
+
+
+@contextlib.contextmanager
+def host_worker(site: str):
+    """A one-thread pool for host evaluations when `site` is "host" (else None), shut down on exit."""
+    worker = ThreadPoolExecutor(1, thread_name_prefix="host-eval") if site == "host" else None
+    try:
+        yield worker
+    finally:
+        if worker is not None:
+            worker.shutdown(cancel_futures=True)
 
 
 def _latest(rows: list[dict], keys: tuple[str, ...], fmt: str) -> dict:

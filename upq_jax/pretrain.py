@@ -7,6 +7,7 @@ what fine-tuning loads: stacked member parameters ``[N, ...]``.
 
 from __future__ import annotations
 
+import functools
 from pathlib import Path
 
 import jax
@@ -48,16 +49,17 @@ def make_epoch_fn(steps: int, batch_size: int, mesh=None, unroll: int | None = N
     return jax.jit(fn)
 
 
-def make_eval_fn(env, num_episodes: int):
-    """jitted ``(states [N], key) -> (agent returns [N, E], ensemble returns [E])``.
+@functools.lru_cache(maxsize=32)
+def make_eval_fn(env, spec: AgentSpec, num_episodes: int):
+    """jitted ``(actor [N, ...], key) -> (agent returns [N, E], ensemble returns [E])``.
 
     Deterministic policies: tanh(mu_i) for each agent, tanh(mu_E) for the ensemble (Eq. 2).
-    All (N + 1) E episodes step together in one batched env (one host callback per step).
+    All (N + 1) E episodes step together in one batched env (one host callback per step). It
+    runs where its inputs are: put on the host CPU (`evaluate.on_host`), it runs there.
     """
 
-    def evaluate(states: cql.CQLState, key):
-        spec = states.config.spec
-        n, e = jax.tree.leaves(states.actor)[0].shape[0], num_episodes
+    def evaluate(actor, key):
+        n, e = jax.tree.leaves(actor)[0].shape[0], num_episodes
         k_agents, k_ens = jax.random.split(key)
         per_agent = jax.vmap(lambda k: env.reset(k, e))(jax.random.split(k_agents, n))  # [N, E, ...]
         start = jax.tree.map(lambda a, b: jnp.concatenate([a.reshape((n * e,) + a.shape[2:]), b]),
@@ -68,7 +70,7 @@ def make_eval_fn(env, num_episodes: int):
             ens = deterministic_ensemble_action(spec.actor_apply, actor, obs[n * e :])
             return jnp.concatenate([jnp.tanh(mu).reshape(n * e, -1), ens])
 
-        ret, _ = rollout_returns(env, act, states.actor, start)
+        ret, _ = rollout_returns(env, act, actor, start)
         return ret[: n * e].reshape(n, e), ret[n * e :]
 
     return jax.jit(evaluate)

@@ -32,7 +32,8 @@ def two_scans(states, key):
 
 
 res = {}
-for name, fn in (("two_scans", two_scans), ("one_batch", pretrain.make_eval_fn(env, 10))) * 2:
+one_batch = lambda s, k: pretrain.make_eval_fn(env, spec, 10)(s.actor, k)  # noqa: E731
+for name, fn in (("two_scans", two_scans), ("one_batch", one_batch)) * 2:
     jax.block_until_ready(fn(st, jax.random.key(1)))
     t = time.perf_counter()
     out = jax.block_until_ready(fn(st, jax.random.key(1)))
