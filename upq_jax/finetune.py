@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from upq_jax import density, replay, upq
+from upq_jax import density, pytree, replay, upq
 from upq_jax.distributions import tanh_gaussian_sample
 from upq_jax.ensemble import deterministic_ensemble_action, ensemble_policy
 from upq_jax.evaluate import many_episode_returns, on_host
@@ -103,11 +103,6 @@ def _flatten_steps(tr: Transition) -> Transition:
     return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), tr)
 
 
-def _concat_batch(a, b):
-    """Two env-state pytrees [B1, ...], [B2, ...] -> one [B1 + B2, ...]."""
-    return jax.tree.map(lambda x, y: jnp.concatenate([x, y]), a, b)
-
-
 def collect(state: FinetuneState, offline: Transition, env, loop: LoopConfig, eval_key=None):
     """`loop.env_steps` steps of the stochastic ensemble policy, then one insertion into the ring.
 
@@ -122,7 +117,7 @@ def collect(state: FinetuneState, offline: Transition, env, loop: LoopConfig, ev
     key, k_collect = jax.random.split(state.key)
     n, n_eval = loop.num_envs, (loop.eval_episodes if eval_key is not None else 0)
     length = max(loop.env_steps, env.max_episode_steps) if n_eval else loop.env_steps
-    env_state = state.env if not n_eval else _concat_batch(state.env, env.reset(eval_key, n_eval))
+    env_state = state.env if not n_eval else pytree.concat(state.env, env.reset(eval_key, n_eval))
 
     def body(carry, xs):
         env_state, ret, alive = carry

@@ -382,7 +382,7 @@ def _file_stamp(path: Path) -> str:
 
 
 # ----------------------------------------------------------------------------- report
-_NOT_TRAINING = {"eval_every", "ckpt_every", "backend", "eval_on"}  # fields that leave the learning unchanged
+_NOT_TRAINING = {*C.UNHASHED, "eval_every", "ckpt_every", "backend"}  # fields that leave the learning unchanged
 
 
 def overrides(out: Path, preset: str) -> dict[str, object]:

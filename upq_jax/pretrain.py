@@ -13,7 +13,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 
-from upq_jax import cql
+from upq_jax import cql, pytree
 from upq_jax.checkpoint import load_params, save_params
 from upq_jax.data.dataset import Dataset, sample
 from upq_jax.ensemble import deterministic_ensemble_action
@@ -62,8 +62,8 @@ def make_eval_fn(env, spec: AgentSpec, num_episodes: int):
         n, e = jax.tree.leaves(actor)[0].shape[0], num_episodes
         k_agents, k_ens = jax.random.split(key)
         per_agent = jax.vmap(lambda k: env.reset(k, e))(jax.random.split(k_agents, n))  # [N, E, ...]
-        start = jax.tree.map(lambda a, b: jnp.concatenate([a.reshape((n * e,) + a.shape[2:]), b]),
-                             per_agent, env.reset(k_ens, e))
+        start = pytree.concat(jax.tree.map(lambda x: x.reshape((n * e,) + x.shape[2:]), per_agent),
+                              env.reset(k_ens, e))
 
         def act(actor, obs):  # obs [(N + 1) E, O]: agent i's E envs, then the ensemble's
             mu = jax.vmap(lambda p, o: spec.actor_apply(p, o)[0])(actor, obs[: n * e].reshape(n, e, -1))

@@ -18,3 +18,8 @@ def stack(trees: Sequence):
 def index(tree, i):
     """Leaf-wise ``x[i]``: one run out of a stacked tree."""
     return jax.tree.map(lambda x: x[i], tree)
+
+
+def concat(*trees):
+    """Leaf-wise concatenation on axis 0: trees [B1, ...], [B2, ...], ... -> [B1 + B2 + ..., ...]."""
+    return jax.tree.map(lambda *xs: jnp.concatenate(xs), *trees)
