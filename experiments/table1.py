@@ -30,8 +30,8 @@ def collect(results: Path, preset: str, tasks: list[str], device: str | None = N
     rows, panels = [], {}
     for task in tasks:
         out = results / task / preset
-        if not (out / "finetune" / "stage.json").exists():
-            print(f"[table1] {task}: no results in {out}; skipped", file=sys.stderr)
+        if not ((out / "finetune" / "stage.json").exists() or (out / "pretrain" / "done.json").exists()):
+            print(f"[table1] {task}: no finished pretraining or fine-tuning in {out}; skipped", file=sys.stderr)
             continue
         P.report(out, task, preset, device, log=lambda _: None)  # refresh the folder's own summary
         summary, curves = P.summarize(out, task, preset, device)
@@ -42,8 +42,8 @@ def collect(results: Path, preset: str, tasks: list[str], device: str | None = N
                          "comparable": summary["comparable"],
                          "paper": r.get("paper"), "env_steps": summary["env_steps"], "device": summary["device"],
                          "dataset_source": (summary.get("dataset") or {}).get("source")})
-        ref = {m: paper_value(task, m) for m in curves} if preset == "paper" else None
-        panels[task] = (curves, ref)
+        if curves:
+            panels[task] = (curves, {m: paper_value(task, m) for m in curves} if preset == "paper" else None)
     return rows, panels
 
 
@@ -98,10 +98,11 @@ def main(argv=None):
     w.writeheader()
     w.writerows(rows)
     write_atomic(a.out / f"table1-{a.preset}.csv", buf.getvalue())
-    plot_panels(panels, a.out / f"figure2-{a.preset}.png")
+    wrote = [a.out / f"table1-{a.preset}.md", a.out / f"table1-{a.preset}.csv"]
+    if panels:  # tasks whose fine-tuning has evaluated
+        wrote.append(plot_panels(panels, a.out / f"figure2-{a.preset}.png"))
     print(to_markdown(rows, a.preset))
-    print(json.dumps({"wrote": [str(a.out / f) for f in (f"table1-{a.preset}.md", f"table1-{a.preset}.csv",
-                                                         f"figure2-{a.preset}.png")]}))
+    print(json.dumps({"wrote": [str(f) for f in wrote]}))
     return 0
 
 

@@ -239,3 +239,33 @@ def test_eval_site_choices(monkeypatch):
     assert P_.eval_site(pre) == "device"
     with pytest.raises(ValueError, match="--pretrain.eval-on host needs JAX's cpu platform.*--pretrain.eval-on device"):
         P_.eval_site(dataclasses.replace(pre, eval_on="host"))
+
+
+def test_summary_of_a_folder_with_pretraining_only(tmp_path):
+    """Before fine-tuning evaluates, a folder's table is the CQL row (Table 1's CQL column);
+    more seeds keep a paper-preset run comparable, a shorter pretraining does not."""
+    import dataclasses
+
+    from upq_jax import config as C
+    from upq_jax import pipeline as P_
+
+    data, pre, fine = C.preset("paper")
+    out = tmp_path / "walker2d-medium-replay" / "paper"
+    (out / "pretrain").mkdir(parents=True)
+    (out / "pretrain" / "done.json").write_text(json.dumps(
+        {"final_eval": {"return_agents": [1000.0, 1200.0], "return_ensemble": 1100.0}}))
+
+    def summary(pre_cfg):
+        cfg = {"task": "walker2d-medium-replay", "preset": "paper", "data": C.to_dict(data),
+               "pretrain": C.to_dict(pre_cfg), "finetune": {**C.to_dict(fine), "seeds": 2}}
+        (out / "config.json").write_text(json.dumps(cfg))
+        return P_.summarize(out, "walker2d-medium-replay", "paper", device="test-device")
+
+    s, curves = summary(pre)
+    assert curves == {} and s["env_steps"] == 0 and s["comparable"] and s["overrides"] == {"finetune.seeds": 2}
+    (row,) = s["table"]
+    assert row["method"] == "CQL" and row["return_mean"] == 1100.0 and row["paper"] == 3142.1
+    assert not summary(dataclasses.replace(pre, epochs=10))[0]["comparable"]
+    (out / "pretrain" / "done.json").unlink()
+    with pytest.raises(ValueError, match="no finished pretraining and no fine-tuning evaluations yet"):
+        summary(pre)

@@ -383,6 +383,7 @@ def _file_stamp(path: Path) -> str:
 
 # ----------------------------------------------------------------------------- report
 _NOT_TRAINING = {*C.UNHASHED, "eval_every", "ckpt_every", "backend"}  # fields that leave the learning unchanged
+_SAME_PROTOCOL = {"finetune.seeds", "finetune.betas"}  # more seeds or other betas: each row stays comparable
 
 
 def overrides(out: Path, preset: str) -> dict[str, object]:
@@ -404,16 +405,17 @@ def summarize(out: Path, task: str, preset: str, device: str | None = None) -> t
     """Final table of a finished (or partial) results folder: ours beside the paper's Table 1.
 
     `return_mean` is the last evaluation (mean over seeds), `last5_mean` the mean of each run's
-    last five evaluations (less noisy); `comparable` is True only for the unmodified paper preset.
+    last five evaluations (less noisy); `comparable` is True only for the paper preset, unmodified
+    but for the seeds and betas swept.
+    A folder whose fine-tuning has not evaluated yet gives the CQL row alone (0 env steps).
     """
     from upq_jax.paper import paper_value
 
     env_name = parse_task(task)[0]
     changed = overrides(out, preset)
-    runs = json.loads((out / "finetune" / "stage.json").read_text())["runs"]
-    rows = [r for r in read_jsonl(out / "finetune" / "metrics.jsonl") if "return" in r]
-    if not rows:
-        raise ValueError(f"{out}: no fine-tuning evaluations yet")
+    stage = out / "finetune" / "stage.json"
+    runs = json.loads(stage.read_text())["runs"] if stage.exists() else []
+    rows = [r for r in read_jsonl(out / "finetune" / "metrics.jsonl") if "return" in r] if runs else []
     steps = np.array([r["eval_env_steps"][0] for r in rows])
     returns = np.array([r["return"] for r in rows])  # [T, R]
     table, curves = [], {}
@@ -426,7 +428,9 @@ def summarize(out: Path, task: str, preset: str, device: str | None = None) -> t
                           "n": len(agents), "score": float(normalized_score(env_name, agents.mean())),
                           "paper": paper_value(task, "CQL"),
                           "note": f"mean of {len(agents)} pretrained agents; ensemble {ev['return_ensemble']:.1f}"})
-    for beta in dict.fromkeys(r["beta"] for r in runs):
+    if not table and not rows:
+        raise ValueError(f"{out}: no finished pretraining and no fine-tuning evaluations yet")
+    for beta in dict.fromkeys(r["beta"] for r in runs) if rows else ():
         idx = [i for i, r in enumerate(runs) if r["beta"] == beta]
         method = method_name(beta)
         final = returns[-1, idx]
@@ -441,8 +445,9 @@ def summarize(out: Path, task: str, preset: str, device: str | None = None) -> t
     if device is None:  # where the fine-tuning ran (recorded when it finished), else this process's
         device = json.loads(done.read_text()).get("device") if done.exists() else None
     summary = {"task": task, "preset": preset, "overrides": changed,
-               "comparable": preset == "paper" and not changed,
-               "device": device or jax.devices()[0].device_kind, "env_steps": int(steps[-1]), "table": table,
+               "comparable": preset == "paper" and set(changed) <= _SAME_PROTOCOL,
+               "device": device or jax.devices()[0].device_kind, "env_steps": int(steps[-1]) if rows else 0,
+               "table": table,
                "dataset": json.loads((out / "dataset.json").read_text()) if (out / "dataset.json").exists() else None}
     return summary, curves
 
@@ -479,8 +484,9 @@ def report(out: Path, task: str, preset: str, device: str | None = None, log: Lo
     write_json(out / "summary.json", summary)
     text = format_table(summary)
     write_atomic(out / "summary.md", text)
-    ref = {m: paper_value(task, m) for m in curves} if preset == "paper" else None
-    plot_curves(curves, out / "curves.png", f"{task} ({preset_label(summary)})", reference=ref)
+    if curves:  # none before fine-tuning evaluates
+        ref = {m: paper_value(task, m) for m in curves} if preset == "paper" else None
+        plot_curves(curves, out / "curves.png", f"{task} ({preset_label(summary)})", reference=ref)
     log(text)
     log(f"results: {out}")
     return summary
