@@ -4,9 +4,10 @@
 # every task where it stopped (finished stages are skipped). Then tabulates what exists.
 #   source experiments/gpu/setup.sh
 #   bash experiments/gpu/table1.sh OUT SECONDS TASK [TASK ...] -- [run options, e.g. --finetune.seeds 2]
-# Results folders: $UPQ_JAX_RUNS (default /tmp/runs)/<task>/paper; OUT gets the logs, the
-# tables (table1-paper.md/.csv, figure2-paper.png) and runs.tgz (every folder, checkpoints
-# excluded; finished pretraining stages keep their ensemble.msgpack).
+# Results folders: $UPQ_JAX_RUNS (default /tmp/runs)/<task>/paper. OUT gets few files, as the
+# device returns at most 8 (16 MiB each): logs.tgz (each task's log and the tables
+# table1-paper.md/.csv, figure2-paper.png), runs.tgz (every folder, checkpoints excluded;
+# finished pretraining stages keep their ensemble.msgpack) and ckpt-<task>.tgz (below).
 # Across leases (the machine's files go with it): an unfinished pretraining stage also leaves
 # OUT/ckpt-<task>.tgz (its latest checkpoint, ~13 MB for 4 agents of 2 x 256). Put the
 # returned runs.tgz / ckpt-*.tgz into the checkout's git-ignored folder $UPQ_JAX_CARRY
@@ -21,16 +22,18 @@ tasks=()
 while [ $# -gt 0 ] && [ "$1" != "--" ]; do tasks+=("$1"); shift; done
 [ "${1:-}" = "--" ] && shift
 runs=${UPQ_JAX_RUNS:-/tmp/runs}; carry=${UPQ_JAX_CARRY:-.runs}
+logs=$(mktemp -d)
 mkdir -p "$out" "$runs"
 for f in "$carry"/runs.tgz "$carry"/ckpt-*.tgz; do
   [ -e "$f" ] && tar -C "$runs" --skip-old-files -xzf "$f" && echo "[table1] unpacked $f"
 done
 for t in "${tasks[@]}"; do
-  timeout -s INT "$secs" python3 -m upq_jax "${UPQ_JAX_COMMAND:-run}" --task "$t" --out "$runs/$t/paper" "$@" >> "$out/$t.log" 2>&1 &
+  timeout -s INT "$secs" python3 -m upq_jax "${UPQ_JAX_COMMAND:-run}" --task "$t" --out "$runs/$t/paper" "$@" >> "$logs/$t.log" 2>&1 &
 done
 wait
-for t in "${tasks[@]}"; do echo "=== $t"; tr '\r' '\n' < "$out/$t.log" | grep -v -i "warning\|settotalmass" | tail -n 4; done
-python3 experiments/table1.py --collect-only --results "$runs" --tasks "${tasks[@]}" --out "$out/tables" | tail -n 12
+for t in "${tasks[@]}"; do echo "=== $t"; tr '\r' '\n' < "$logs/$t.log" | grep -v -i "warning\|settotalmass" | tail -n 4; done
+python3 experiments/table1.py --collect-only --results "$runs" --tasks "${tasks[@]}" --out "$logs/tables" | tail -n 12
+tar -C "$logs" -czf "$out/logs.tgz" .
 tar -C "$runs" --exclude=ckpt -czf "$out/runs.tgz" .
 for t in "${tasks[@]}"; do
   p="$t/paper/pretrain"
