@@ -147,7 +147,7 @@ def test_finetune_eval_on_host_gives_the_rows_of_eval_during_collection(tmp_path
 
 def test_pretrain_eval_on_host_gives_the_rows_of_device_eval(tmp_path, hopper_file, capsys):
     """--pretrain.eval-on host (a CPU worker thread beside the next epoch) and device: the same
-    rows, evaluations included; switching it does not invalidate the cached stage."""
+    rows, evaluations included; switching it or the checkpoint interval keeps the stage cached."""
     base = ["pretrain", "--task", "hopper-medium", "--preset", "test", "--data.dataset", str(hopper_file),
             "--no-progress", "--pretrain.epochs", "5"]
     rows = {}
@@ -161,7 +161,8 @@ def test_pretrain_eval_on_host_gives_the_rows_of_device_eval(tmp_path, hopper_fi
     for a, b in zip(rows["device"], rows["host"], strict=True):
         for k in a:
             np.testing.assert_allclose(a[k], b[k], rtol=1e-5, err_msg=k)
-    rc, cap = run(base + ["--out", str(tmp_path / "host"), "--pretrain.eval-on", "device"], capsys)
+    rc, cap = run(base + ["--out", str(tmp_path / "host"), "--pretrain.eval-on", "device",
+                          "--pretrain.ckpt-every", "3"], capsys)
     assert rc == 0 and "[pretrain] done already" in cap.out, "a finished stage must stay cached"
 
 

@@ -157,7 +157,7 @@ def to_dict(cfg) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
 
 
-UNHASHED = ("eval_on",)
+UNHASHED = ("eval_on", "ckpt_every")
 """fields that change neither the learning nor any stored result's meaning: a stage resumes
 under a new value (the fingerprint ignores them)"""
 
