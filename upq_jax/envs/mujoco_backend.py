@@ -174,11 +174,13 @@ class MujocoBackend:
     def _host_step(self, rows, packed):
         """rows uint32 [..., nstate, 2], packed f32 [..., A + 1 + nq + nv] (action, truncate,
         reset qpos, reset qvel) -> (rows, f32 [..., 2 (nq + nv) + 2]: qpos, qvel, reward,
-        terminated, then qpos, qvel after the auto-reset)."""
-        lead = np.shape(packed)[:-1]
+        terminated, then qpos, qvel after the auto-reset). The callback passes jax Arrays:
+        they become numpy views first, so that no numpy call below dispatches a JAX op."""
+        rows, packed = np.asarray(rows), np.asarray(packed, np.float32)
+        lead = packed.shape[:-1]
         n, nq, nv, nu = math.prod(lead), self.nq, self.nv, self.nu
-        rows = rows_to_f64(np.reshape(rows, (n, self.nstate, 2)))
-        packed = np.asarray(packed, np.float32).reshape(n, -1)
+        rows = rows_to_f64(rows.reshape(n, self.nstate, 2))
+        packed = packed.reshape(n, -1)
         action, truncate = packed[:, :nu], packed[:, nu] > 0.5
         qs, vs = (
             slice(self._qpos_off, self._qpos_off + nq),
