@@ -382,7 +382,7 @@ def _file_stamp(path: Path) -> str:
 
 
 # ----------------------------------------------------------------------------- report
-_NOT_TRAINING = {*C.UNHASHED, "eval_every", "ckpt_every", "backend"}  # fields that leave the learning unchanged
+_NOT_TRAINING = {*C.UNHASHED, "eval_every", "backend"}  # fields that leave the learning unchanged
 _SAME_PROTOCOL = {"finetune.seeds", "finetune.betas"}  # more seeds or other betas: each row stays comparable
 
 
