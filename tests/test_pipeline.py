@@ -145,6 +145,24 @@ def test_finetune_eval_on_host_gives_the_rows_of_eval_during_collection(tmp_path
     assert rc == 0 and "[finetune] done already" in cap.out, "a finished stage must stay cached"
 
 
+def test_finetune_run_alone_equals_its_row_in_the_sweep(tmp_path, hopper_file, capsys):
+    """`--finetune.betas 0.01 0` and `--finetune.betas 0` from the same pretrained ensemble:
+    the beta = 0 run's metrics and evaluation returns are the same in both folders."""
+    base = ["finetune", "--task", "hopper-medium", "--preset", "test", "--data.dataset", str(hopper_file),
+            "--no-progress"]
+    assert run(base + ["--out", str(tmp_path / "sweep"), "--finetune.betas", "0.01", "0"])[0] == 0
+    ens = tmp_path / "sweep" / "pretrain" / "ensemble.msgpack"
+    assert run(base + ["--out", str(tmp_path / "alone"), "--finetune.betas", "0", "--ensemble", str(ens)])[0] == 0
+    rows = {k: [json.loads(x) for x in (tmp_path / k / "finetune" / "metrics.jsonl").read_text().splitlines()]
+            for k in ("sweep", "alone")}
+    assert [r["epoch"] for r in rows["sweep"]] == [r["epoch"] for r in rows["alone"]]
+    assert all("return" in r for r in rows["alone"]) and all("critic_loss" in r for r in rows["alone"][1:])
+    for s, a in zip(rows["sweep"], rows["alone"], strict=True):
+        for k in ("return", "critic_loss", "online_fraction"):
+            if k in s:
+                np.testing.assert_allclose(s[k][1], a[k][0], rtol=1e-3, err_msg=f"epoch {s['epoch']} {k}")
+
+
 def test_pretrain_eval_on_host_gives_the_rows_of_device_eval(tmp_path, hopper_file, capsys):
     """--pretrain.eval-on host (a CPU worker thread beside the next epoch) and device: the same
     rows, evaluations included; switching it or the checkpoint interval keeps the stage cached."""

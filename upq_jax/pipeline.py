@@ -286,7 +286,10 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
         + ("host CPU, beside training" if eval_on == "host" else "training device, during collection"))
 
     def eval_keys(e):
-        return jax.random.split(jax.random.fold_in(k_eval, e), len(runs))
+        """[R] keys of the evaluation after e epochs: one per seed (its betas play the same
+        episodes), whatever else the sweep holds, so a run alone evaluates as in the sweep."""
+        k = jax.random.fold_in(k_eval, e)
+        return jax.numpy.stack([jax.random.fold_in(k, r["seed"]) for r in runs])
 
     def eval_row(ret, env_steps):
         """returns [R, E] of the policy after `env_steps` [R] online steps -> metrics-row fields."""
