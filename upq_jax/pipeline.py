@@ -285,11 +285,12 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
         f"sampling={cfg.sampling}, backend={cfg.backend}, on {where}; evaluation on the "
         + ("host CPU, beside training" if eval_on == "host" else "training device, during collection"))
 
+    run_seeds = jax.numpy.asarray([r["seed"] for r in runs])
+
     def eval_keys(e):
         """[R] keys of the evaluation after e epochs: one per seed (its betas play the same
         episodes), whatever else the sweep holds, so a run alone evaluates as in the sweep."""
-        k = jax.random.fold_in(k_eval, e)
-        return jax.numpy.stack([jax.random.fold_in(k, r["seed"]) for r in runs])
+        return jax.vmap(jax.random.fold_in, in_axes=(None, 0))(jax.random.fold_in(k_eval, e), run_seeds)
 
     def eval_row(ret, env_steps):
         """returns [R, E] of the policy after `env_steps` [R] online steps -> metrics-row fields."""
