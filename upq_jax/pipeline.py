@@ -356,7 +356,15 @@ def eval_site(cfg: C.PretrainConfig | C.FinetuneConfig) -> str:
                          f"add cpu to it or use --{stage}.eval-on {inline}")
     if cfg.eval_on != "auto":
         return cfg.eval_on
-    return "host" if host_ok and cfg.backend == "mujoco" and jax.default_backend() != "cpu" else inline
+    few_runs = isinstance(cfg, C.FinetuneConfig) and len(cfg.betas) * cfg.seeds < HOST_EVAL_MIN_RUNS
+    host = host_ok and cfg.backend == "mujoco" and jax.default_backend() != "cpu" and not few_runs
+    return "host" if host else inline
+
+
+HOST_EVAL_MIN_RUNS = 16
+"""Fine-tuning sweeps of fewer runs evaluate in the collection scan under "auto". H100, hopper,
+same process: 1 run 1.31 s per epoch in the collection against 1.89 s with the host's
+evaluation (1.46 s alone) outlasting the 0.93 s epoch beside it; 16 runs 3.34 s against 3.19 s."""
 
 
 @contextlib.contextmanager

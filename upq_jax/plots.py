@@ -13,6 +13,11 @@ from upq_jax.checkpoint import write_atomic
 Curves = dict[str, tuple[np.ndarray, np.ndarray]]  # method -> (env_steps [T], returns [S, T])
 
 
+def _thousands(x: float, _pos=None) -> str:
+    """Tick label: 150000 -> "150k" (full numbers run into each other at 200k steps)."""
+    return f"{x / 1000:g}k" if x else "0"
+
+
 def _draw(ax, curves: Curves, title: str, reference: dict[str, float] | None, colors) -> None:
     for i, (method, (steps, returns)) in enumerate(curves.items()):
         returns = np.atleast_2d(np.asarray(returns, np.float64))
@@ -24,6 +29,7 @@ def _draw(ax, curves: Curves, title: str, reference: dict[str, float] | None, co
         if reference and reference.get(method) is not None:
             ax.axhline(reference[method], color=c, linestyle="--", linewidth=0.8, alpha=0.7)
     ax.set_title(title, fontsize=9)
+    ax.xaxis.set_major_formatter(_thousands)
     ax.set_xlabel("environment steps", fontsize=8)
     ax.set_ylabel("average return", fontsize=8)
     ax.tick_params(labelsize=7)
