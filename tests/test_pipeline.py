@@ -288,7 +288,9 @@ def test_summary_of_a_folder_with_pretraining_only(tmp_path):
     assert curves == {} and s["env_steps"] == 0 and s["comparable"] and s["overrides"] == {"finetune.seeds": 2}
     (row,) = s["table"]
     assert row["method"] == "CQL" and row["return_mean"] == 1100.0 and row["paper"] == 3142.1
-    assert not summary(dataclasses.replace(pre, epochs=10))[0]["comparable"]
+    assert P_.preset_label(s) == "paper, finetune.seeds=2"
+    short = summary(dataclasses.replace(pre, epochs=10))[0]
+    assert not short["comparable"] and P_.preset_label(short) == "paper (modified)"
     (out / "pretrain" / "done.json").unlink()
     with pytest.raises(ValueError, match="no finished pretraining and no fine-tuning evaluations yet"):
         summary(pre)

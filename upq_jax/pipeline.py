@@ -465,7 +465,12 @@ def summarize(out: Path, task: str, preset: str, device: str | None = None) -> t
 
 
 def preset_label(summary: dict) -> str:
-    return summary["preset"] + (" (modified)" if summary.get("overrides") else "")
+    """"paper", "paper, finetune.seeds=2" (more seeds or other betas: same protocol) or
+    "paper (modified)" (any other change)."""
+    changed = summary.get("overrides") or {}
+    if changed and set(changed) <= _SAME_PROTOCOL:
+        return summary["preset"] + ", " + ", ".join(f"{k}={v}" for k, v in changed.items())
+    return summary["preset"] + (" (modified)" if changed else "")
 
 
 def format_table(summary: dict) -> str:
