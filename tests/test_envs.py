@@ -94,7 +94,9 @@ def test_mujoco_backend_is_bit_exact(name, nthread):
     q64, v64 = env.impl.qpos_qvel_f64(state.physics)
     np.testing.assert_array_equal(q64, ref["qpos0"])
     np.testing.assert_array_equal(v64, ref["qvel0"])
+    assert env.impl.threads(EPISODES) is None  # chosen at the first step of a batch size
     final, tr = rollout(env, state, ref["actions"])
+    assert 1 <= env.impl.threads(EPISODES) <= (nthread or EPISODES)
     fq, fv = env.impl.qpos_qvel_f64(final.physics)
     for e in range(EPISODES):
         n = ref["length"][e]

@@ -12,9 +12,7 @@ with open(sys.argv[1], "a") as f:
     for name in ("hopper", "walker2d"):
         env = make_env(name, "mujoco")
         for batch in (1, 11, 16, 176):
-            row = _bench_jax(env, batch, 300, 0)
-            b = env.impl._batches.get(batch)
-            row["nthread"] = getattr(b[0], "nthread", None) if b else None
+            row = _bench_jax(env, batch, 300, 0)  # names the thread count picked ("nthread")
             f.write(json.dumps(row) + "\n")
             print(name, batch, round(row["ms_per_step"], 3), "ms, threads", row["nthread"], flush=True)
         f.write(json.dumps(_bench_gymnasium(name, 1, 300, 0)) + "\n")

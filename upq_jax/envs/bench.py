@@ -45,6 +45,8 @@ def _bench_jax(env, batch: int, steps: int, seed: int) -> dict:
     row = _row(env.name, env.backend, batch, steps, wall, compile_s, jax.default_backend())
     if env.backend == "mjx":
         row["solver"] = (env.impl.iterations, env.impl.ls_iterations)
+    else:
+        row["nthread"] = env.impl.threads(batch)
     return row
 
 

@@ -143,6 +143,11 @@ class MujocoBackend:
             rows[..., self._qvel_off : self._qvel_off + self.nv],
         )
 
+    def threads(self, n: int) -> int | None:
+        """Threads stepping a batch of n simulations (None before the first step of that size)."""
+        with self._lock:
+            return self._batches[n][0].nthread if n in self._batches else None
+
     # ---- host side ------------------------------------------------------------------------
     def _batch(self, n: int) -> tuple[mj_batch.Batch, threading.Lock]:
         with self._lock:
