@@ -146,6 +146,50 @@ def test_mjx_halfcheetah_short_horizon_parity():
     assert not tr.terminated.any()
 
 
+_FLOAT64_SCRIPT = """
+import json, sys
+import jax, jax.numpy as jnp, numpy as np
+import test_envs as T
+out = {}
+for name in T.ENV_NAMES:
+    ref = T.gym_reference(name)
+    env = T.make_env(name, "mjx", dtype=jnp.float64)  # SOLVER_DEFAULTS, as in float32
+    _, tr = T.rollout(env, env.reset_to(ref["qpos0"], ref["qvel0"], jax.random.key(0)), ref["actions"])
+    rows = []
+    for e in range(T.EPISODES):
+        n = ref["length"][e]
+        m = min(n, 50)
+        end = T.first_termination(tr.terminated[e, :n])
+        rows.append({"obs": float(np.abs(tr.next_obs[e, :m] - ref["obs"][e, :m]).max()),
+                     "reward": float(np.abs(tr.reward[e, :m] - ref["reward"][e, :m]).max()),
+                     "same_end": bool(end == (n if ref["terminated"][e] else None))})
+    out[name] = {"dtype": str(tr.next_obs.dtype), "episodes": rows}
+print("F64", json.dumps(out))
+"""
+
+
+def test_mjx_float64_parity_over_50_steps():
+    """MJX at our solver settings in float64 (JAX's x64 mode, a subprocess) follows gymnasium
+    within 1e-3 over the first 50 steps of every episode, halfcheetah included, with the same
+    termination steps: what float32 HalfCheetah loses over 50 steps is float32 rounding
+    amplified by its chaos, not the physics or the solver settings."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    here = os.path.dirname(__file__)
+    env = {**os.environ, "JAX_ENABLE_X64": "1", "PYTHONPATH": here + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    proc = subprocess.run([sys.executable, "-c", _FLOAT64_SCRIPT], env=env, capture_output=True, text=True,
+                          timeout=900)
+    line = next((x for x in proc.stdout.splitlines() if x.startswith("F64 ")), None)
+    assert line is not None, proc.stdout[-2000:] + proc.stderr[-4000:]
+    for name, r in json.loads(line[4:]).items():
+        assert r["dtype"] == "float64", name
+        for e, ep in enumerate(r["episodes"]):
+            assert ep["obs"] < 1e-3 and ep["reward"] < 1e-3 and ep["same_end"], (name, e, ep)
+
+
 # ---------------------------------------------------------------------------------------------
 @pytest.mark.parametrize("name", ENV_NAMES)
 def test_reset_distribution_matches_gymnasium(name):
@@ -305,3 +349,10 @@ def test_bench_envs_smoke():
     assert [(r["backend"], r["batch"]) for r in rows] == [("mujoco", 1), ("mujoco", 4), ("gymnasium", 1)]
     assert all(r["ms_per_step"] > 0 and r["env_steps_per_s"] > 0 for r in rows)
     assert rows[0]["compile_s"] > 0 and rows[-1]["compile_s"] is None
+
+
+def test_mjx_dtype_errors():
+    with pytest.raises(ValueError, match="JAX_ENABLE_X64=1"):
+        make_env("hopper", "mjx", dtype=jnp.float64)
+    with pytest.raises(ValueError, match="float32 or float64"):
+        make_env("hopper", "mjx", dtype=jnp.float16)

@@ -70,7 +70,7 @@ class Env:
     def _initial(self, physics, keys) -> EnvState:
         qpos, qvel = self.impl.qpos_qvel(physics)
         b = qpos.shape[0]
-        zi, zf = jnp.zeros((b,), jnp.int32), jnp.zeros((b,), jnp.float32)
+        zi, zf = jnp.zeros((b,), jnp.int32), jnp.zeros((b,), qpos.dtype)  # float32 but for float64 MJX
         return EnvState(physics, self.spec.obs(qpos, qvel), zi, keys, zf, zi, zf, zi, zi)
 
     def reset(self, key, num_envs: int) -> EnvState:

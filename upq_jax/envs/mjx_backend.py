@@ -1,4 +1,5 @@
-"""Pure-JAX backend: MJX (`mujoco.mjx`) on gymnasium's XMLs, vmapped over the batch, float32."""
+"""Pure-JAX backend: MJX (`mujoco.mjx`) on gymnasium's XMLs, vmapped over the batch, float32
+(float64 on request, with JAX's x64 mode on: for checking the physics against C MuJoCo)."""
 
 from __future__ import annotations
 
@@ -46,11 +47,18 @@ def _chunked_vmap(f, chunk: int, *xs):
 
 
 class MjxBackend:
-    """MJX stepping; `iterations` / `ls_iterations` override the solver (None: SOLVER_DEFAULTS)."""
+    """MJX stepping; `iterations` / `ls_iterations` override the solver (None: SOLVER_DEFAULTS);
+    `dtype` float64 needs JAX's x64 mode (JAX_ENABLE_X64=1)."""
 
     name = "mjx"
 
-    def __init__(self, env_name: str, iterations: int | None = None, ls_iterations: int | None = None):
+    def __init__(self, env_name: str, iterations: int | None = None, ls_iterations: int | None = None,
+                 dtype=jnp.float32):
+        self.dtype = jnp.dtype(dtype)
+        if self.dtype not in (jnp.float32, jnp.float64):
+            raise ValueError(f"MJX dtype must be float32 or float64, got {self.dtype}")
+        if self.dtype == jnp.float64 and not jax.config.jax_enable_x64:
+            raise ValueError("float64 MJX needs JAX's x64 mode: set JAX_ENABLE_X64=1 before JAX starts")
         self.spec = SPECS[env_name]
         m = copy.copy(load_model(env_name))
         it, ls = SOLVER_DEFAULTS[env_name]
@@ -61,13 +69,13 @@ class MjxBackend:
         self.dt = m.opt.timestep * self.spec.frame_skip
         self.model = mjx.put_model(m)
         self._data0 = mjx.make_data(self.model)
-        self.qpos0 = jnp.asarray(m.qpos0, jnp.float32)
+        self.qpos0 = jnp.asarray(m.qpos0, self.dtype)
 
     def init(self, qpos, qvel) -> mjx.Data:
         """qpos [B, nq], qvel [B, nv] -> batched mjx.Data at gymnasium's reset (zero warm start)."""
         b = jnp.shape(qpos)[0]
         data = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), self._data0)
-        return data.replace(qpos=jnp.asarray(qpos, jnp.float32), qvel=jnp.asarray(qvel, jnp.float32))
+        return data.replace(qpos=jnp.asarray(qpos, self.dtype), qvel=jnp.asarray(qvel, self.dtype))
 
     def reset_where(self, done, data: mjx.Data, qpos, qvel) -> mjx.Data:
         """Envs with done [B] restart from qpos [B, nq], qvel [B, nv]; derived fields are
@@ -95,7 +103,7 @@ class MjxBackend:
         model, n = self.model, self.spec.frame_skip
 
         def one(d, a):
-            d = d.replace(ctrl=a)
+            d = d.replace(ctrl=a.astype(d.ctrl.dtype))
             return jax.lax.fori_loop(0, n, lambda _, d: mjx.step(model, d), d)
 
         if jax.default_backend() == "cpu" and action.shape[0] > CPU_CHUNK:
