@@ -339,6 +339,12 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
     return d
 
 
+HOST_EVAL_MIN_RUNS = 16
+"""Fine-tuning sweeps of fewer runs evaluate in the collection scan under "auto". H100, hopper,
+same process: 1 run 1.31 s per epoch in the collection against 1.89 s with the host's
+evaluation (1.46 s alone) outlasting the 0.93 s epoch beside it; 16 runs 3.34 s against 3.19 s."""
+
+
 def eval_site(cfg: C.PretrainConfig | C.FinetuneConfig) -> str:
     """Where a stage evaluates: "host" (a CPU worker thread beside the accelerator) or on the
     training device ("device" when pretraining, "collect" when fine-tuning)."""
@@ -359,12 +365,6 @@ def eval_site(cfg: C.PretrainConfig | C.FinetuneConfig) -> str:
     few_runs = isinstance(cfg, C.FinetuneConfig) and len(cfg.betas) * cfg.seeds < HOST_EVAL_MIN_RUNS
     host = host_ok and cfg.backend == "mujoco" and jax.default_backend() != "cpu" and not few_runs
     return "host" if host else inline
-
-
-HOST_EVAL_MIN_RUNS = 16
-"""Fine-tuning sweeps of fewer runs evaluate in the collection scan under "auto". H100, hopper,
-same process: 1 run 1.31 s per epoch in the collection against 1.89 s with the host's
-evaluation (1.46 s alone) outlasting the 0.93 s epoch beside it; 16 runs 3.34 s against 3.19 s."""
 
 
 @contextlib.contextmanager

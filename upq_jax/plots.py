@@ -14,8 +14,8 @@ Curves = dict[str, tuple[np.ndarray, np.ndarray]]  # method -> (env_steps [T], r
 
 
 def _thousands(x: float, _pos=None) -> str:
-    """Tick label: 150000 -> "150k" (full numbers run into each other at 200k steps)."""
-    return f"{x / 1000:g}k" if x else "0"
+    """Tick label: 150000 -> "150k" (full numbers run into each other at 200k steps); 40 -> "40"."""
+    return f"{x / 1000:g}k" if abs(x) >= 1000 else f"{x:g}"
 
 
 def _draw(ax, curves: Curves, title: str, reference: dict[str, float] | None, colors) -> None:
