@@ -4,8 +4,8 @@ Layout of a results folder (default ``results/<task>/<preset>``)::
 
     config.json                 what was asked for (task, preset, every stage's config)
     dataset.json                which dataset was used (source, path, statistics)
-    pretrain/  stage.json, metrics.jsonl, ckpt/, ensemble.msgpack, done.json
-    finetune/  stage.json, metrics.jsonl, ckpt/, done.json
+    pretrain/  stage.json, metrics.jsonl, ckpt/, ensemble.msgpack, devices.json, done.json
+    finetune/  stage.json, metrics.jsonl, ckpt/, devices.json, done.json
     summary.json, summary.md, curves.png
 
 A stage whose ``done.json`` carries the same fingerprint (its config and everything upstream)
@@ -127,6 +127,27 @@ def _stage_dir(out: Path, name: str, fp: str, force: bool, log: Log) -> tuple[Pa
     return d, False
 
 
+def _record_device(d: Path, ckpt: Checkpointer) -> list[dict]:
+    """``d/devices.json``: which device ran which epochs of the stage, as
+    [{"device", "first_epoch"}], one entry per process that resumed it (epochs a process
+    ran past its last checkpoint are redone by the next, which replaces its entry)."""
+    path, first = d / "devices.json", (ckpt.latest_step() or 0) + 1
+    seen = json.loads(path.read_text()) if path.exists() else []
+    seen = [x for x in seen if x["first_epoch"] < first] + [{"device": jax.devices()[0].device_kind,
+                                                             "first_epoch": first}]
+    write_json(path, seen)
+    return seen
+
+
+def format_devices(devices: list[dict], n_epochs: int) -> str:
+    """[{"device", "first_epoch"}] -> "A" or "A (epochs 1-620), B (621-1000)"."""
+    if len({x["device"] for x in devices}) <= 1:
+        return devices[0]["device"] if devices else "unknown device"
+    ends = [x["first_epoch"] - 1 for x in devices[1:]] + [n_epochs]
+    return ", ".join(f"{x['device']} ({'epochs ' if i == 0 else ''}{x['first_epoch']}-{end})"
+                     for i, (x, end) in enumerate(zip(devices, ends, strict=True)))
+
+
 # ----------------------------------------------------------------------------- data
 def resolve(st: Stages, log: Log = print) -> tuple[Dataset, DatasetInfo]:
     """The task's dataset: --dataset, D4RL folder, Minari, generated cache, else generate it."""
@@ -220,9 +241,11 @@ def stage_pretrain(st: Stages, dataset: Dataset, info: DatasetInfo, log: Log = p
             m["prior_eval"] = prior.result() if worker is not None else prior
         return states, m
 
+    ckpt = Checkpointer(d / "ckpt")
+    devices = _record_device(d, ckpt)
     loop = runner.EpochLoop(
         name="pretrain", n_epochs=cfg.epochs, steps_per_epoch=cfg.steps_per_epoch, epoch_fn=epoch,
-        eval_fn=evaluate, eval_every=cfg.eval_every, deferred_eval=True, checkpointer=Checkpointer(d / "ckpt"),
+        eval_fn=evaluate, eval_every=cfg.eval_every, deferred_eval=True, checkpointer=ckpt,
         ckpt_every=cfg.ckpt_every, metrics_path=d / "metrics.jsonl", progress=st.progress,
         postfix=lambda rows: _latest(rows, ("critic_loss", "return_ensemble"), "{:.1f}"),
     )
@@ -230,7 +253,7 @@ def stage_pretrain(st: Stages, dataset: Dataset, info: DatasetInfo, log: Log = p
         states, rows = runner.run(loop, states, resume=True)
     pretrain.save_ensemble(ens_path, states, {"task": st.task, "dataset": _data_fingerprint(info)})
     last = next((r for r in reversed(rows) if "return_ensemble" in r), {})
-    write_json(d / "done.json", {"fingerprint": fp, "final_eval": last})
+    write_json(d / "done.json", {"fingerprint": fp, "final_eval": last, "devices": devices})
     log(f"[pretrain] wrote {ens_path}")
     return ens_path
 
@@ -325,17 +348,19 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
     def evaluate(states, e):
         return eval_row(eval_fn(states.agent.actor, eval_keys(e)), states.env_steps)
 
+    ckpt = Checkpointer(d / "ckpt")
+    devices = _record_device(d, ckpt)
     loop = runner.EpochLoop(
         name="finetune", n_epochs=cfg.epochs, steps_per_epoch=cfg.updates_per_epoch, epoch_fn=epoch,
         eval_fn=evaluate, eval_every=cfg.eval_every, eval_initial=True, deferred_eval=True,
-        checkpointer=Checkpointer(d / "ckpt"), ckpt_every=cfg.ckpt_every,
+        checkpointer=ckpt, ckpt_every=cfg.ckpt_every,
         metrics_path=d / "metrics.jsonl", progress=st.progress,
         postfix=lambda rows: _latest(rows, ("return",), "{:.0f}"),
     )
     with host_worker(eval_on) as worker:
         states, rows = runner.run(loop, states, resume=True)
     write_json(d / "done.json", {"fingerprint": fp, "runs": runs, "device": jax.devices()[0].device_kind,
-                                 "wall_s": rows[-1]["wall_s"] if rows else 0.0})
+                                 "devices": devices, "wall_s": rows[-1]["wall_s"] if rows else 0.0})
     return d
 
 
@@ -413,6 +438,24 @@ def overrides(out: Path, preset: str) -> dict[str, object]:
     return diff
 
 
+def _stage_devices(out: Path) -> str | None:
+    """Where a folder's finished stages ran, from their done.json: "X" when one device ran
+    both, else "fine-tuning: X; pretraining: A (epochs 1-620), B (621-1000)"."""
+    cfg = json.loads((out / "config.json").read_text()) if (out / "config.json").exists() else {}
+    have = {}
+    for name, label in (("finetune", "fine-tuning"), ("pretrain", "pretraining")):
+        done = out / name / "done.json"
+        info = json.loads(done.read_text()) if done.exists() else {}
+        if info.get("devices"):
+            n = cfg.get(name, {}).get("epochs") or info["devices"][-1]["first_epoch"]
+            have[label] = format_devices(info["devices"], n)
+        elif info.get("device"):  # fine-tuned before devices.json existed
+            have[label] = info["device"]
+    if len(set(have.values())) == 1 and "fine-tuning" in have:
+        return have["fine-tuning"]
+    return "; ".join(f"{k}: {v}" for k, v in have.items()) or None
+
+
 def summarize(out: Path, task: str, preset: str, device: str | None = None) -> tuple[dict, dict]:
     """Final table of a finished (or partial) results folder: ours beside the paper's Table 1.
 
@@ -453,12 +496,10 @@ def summarize(out: Path, task: str, preset: str, device: str | None = None) -> t
                       "score": float(normalized_score(env_name, final.mean())),
                       "initial_return": float(returns[0, idx].mean()),
                       "paper": paper_value(task, method), "note": f"after {int(steps[-1])} env steps"})
-    done = out / "finetune" / "done.json"
-    if device is None:  # where the fine-tuning ran (recorded when it finished), else this process's
-        device = json.loads(done.read_text()).get("device") if done.exists() else None
     summary = {"task": task, "preset": preset, "overrides": changed,
                "comparable": preset == "paper" and set(changed) <= _SAME_PROTOCOL,
-               "device": device or jax.devices()[0].device_kind, "env_steps": int(steps[-1]) if rows else 0,
+               "device": device or _stage_devices(out) or jax.devices()[0].device_kind,
+               "env_steps": int(steps[-1]) if rows else 0,
                "table": table,
                "dataset": json.loads((out / "dataset.json").read_text()) if (out / "dataset.json").exists() else None}
     return summary, curves
