@@ -306,6 +306,7 @@ def test_summary_of_a_folder_with_pretraining_only(tmp_path):
         "fine-tuning: H100; pretraining: H100 (epochs 1-620), H200 (621-1000)"
     assert P_.format_devices([{"device": "H100", "first_epoch": 1}, {"device": "H100", "first_epoch": 9}], 20) \
         == "H100"
+    assert P_.format_devices([{"device": "H100", "first_epoch": 9}], 20) == "unrecorded (epochs 1-8), H100 (9-20)"
     shutil.rmtree(out / "finetune")
     (out / "pretrain" / "done.json").unlink()
     with pytest.raises(ValueError, match="no finished pretraining and no fine-tuning evaluations yet"):

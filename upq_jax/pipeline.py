@@ -140,9 +140,12 @@ def _record_device(d: Path, ckpt: Checkpointer) -> list[dict]:
 
 
 def format_devices(devices: list[dict], n_epochs: int) -> str:
-    """[{"device", "first_epoch"}] -> "A" or "A (epochs 1-620), B (621-1000)"."""
+    """[{"device", "first_epoch"}] -> "A" or "A (epochs 1-620), B (621-1000)"; epochs before
+    the first entry (a stage begun before devices.json existed) are "unrecorded"."""
+    if devices and devices[0]["first_epoch"] > 1:
+        devices = [{"device": "unrecorded", "first_epoch": 1}, *devices]
     if len({x["device"] for x in devices}) <= 1:
-        return devices[0]["device"] if devices else "unknown device"
+        return devices[0]["device"] if devices else "unrecorded"
     ends = [x["first_epoch"] - 1 for x in devices[1:]] + [n_epochs]
     return ", ".join(f"{x['device']} ({'epochs ' if i == 0 else ''}{x['first_epoch']}-{end})"
                      for i, (x, end) in enumerate(zip(devices, ends, strict=True)))
