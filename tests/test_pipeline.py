@@ -99,7 +99,7 @@ def test_interrupted_pretrain_resumes_to_same_parameters(tmp_path, hopper_file, 
     assert run(base + ["--out", str(tmp_path / "a")])[0] == 0
     rc, cap = interrupt_then_resume(P, base + ["--out", str(tmp_path / "b")], monkeypatch, capsys, how)
     assert rc == 0 and "resuming" in cap.out
-    first, second = json.loads((tmp_path / "b" / "pretrain" / "done.json").read_text())["devices"]
+    first, second = json.loads((tmp_path / "b" / "pretrain" / "devices.json").read_text())
     assert first["first_epoch"] == 1 and 1 < second["first_epoch"] <= 3  # the resumed process's epochs
     rows = {k: [json.loads(x) for x in (tmp_path / k / "pretrain" / "metrics.jsonl").read_text().splitlines()]
             for k in ("a", "b")}
@@ -295,13 +295,13 @@ def test_summary_of_a_folder_with_pretraining_only(tmp_path):
     short = summary(dataclasses.replace(pre, epochs=10))[0]
     assert not short["comparable"] and P_.preset_label(short) == "paper (modified)"
     summary(pre)  # config.json back to 1000 pretraining epochs
-    (out / "pretrain" / "done.json").write_text(json.dumps(
-        {"final_eval": {"return_agents": [1000.0], "return_ensemble": 1100.0},
-         "devices": [{"device": "H100", "first_epoch": 1}, {"device": "H200", "first_epoch": 621}]}))
+    (out / "pretrain" / "devices.json").write_text(json.dumps(
+        [{"device": "H100", "first_epoch": 1}, {"device": "H200", "first_epoch": 621}]))
     assert P_.summarize(out, "walker2d-medium-replay", "paper")[0]["device"] == \
         "pretraining: H100 (epochs 1-620), H200 (621-1000)"
     (out / "finetune").mkdir()
-    (out / "finetune" / "done.json").write_text(json.dumps({"devices": [{"device": "H100", "first_epoch": 1}]}))
+    (out / "finetune" / "done.json").write_text("{}")
+    (out / "finetune" / "devices.json").write_text(json.dumps([{"device": "H100", "first_epoch": 1}]))
     assert P_.summarize(out, "walker2d-medium-replay", "paper")[0]["device"] == \
         "fine-tuning: H100; pretraining: H100 (epochs 1-620), H200 (621-1000)"
     assert P_.format_devices([{"device": "H100", "first_epoch": 1}, {"device": "H100", "first_epoch": 9}], 20) \

@@ -127,7 +127,7 @@ def _stage_dir(out: Path, name: str, fp: str, force: bool, log: Log) -> tuple[Pa
     return d, False
 
 
-def _record_device(d: Path, ckpt: Checkpointer) -> list[dict]:
+def _record_device(d: Path, ckpt: Checkpointer) -> None:
     """``d/devices.json``: which device ran which epochs of the stage, as
     [{"device", "first_epoch"}], one entry per process that resumed it (epochs a process
     ran past its last checkpoint are redone by the next, which replaces its entry)."""
@@ -136,7 +136,6 @@ def _record_device(d: Path, ckpt: Checkpointer) -> list[dict]:
     seen = [x for x in seen if x["first_epoch"] < first] + [{"device": jax.devices()[0].device_kind,
                                                              "first_epoch": first}]
     write_json(path, seen)
-    return seen
 
 
 def format_devices(devices: list[dict], n_epochs: int) -> str:
@@ -245,7 +244,7 @@ def stage_pretrain(st: Stages, dataset: Dataset, info: DatasetInfo, log: Log = p
         return states, m
 
     ckpt = Checkpointer(d / "ckpt")
-    devices = _record_device(d, ckpt)
+    _record_device(d, ckpt)
     loop = runner.EpochLoop(
         name="pretrain", n_epochs=cfg.epochs, steps_per_epoch=cfg.steps_per_epoch, epoch_fn=epoch,
         eval_fn=evaluate, eval_every=cfg.eval_every, deferred_eval=True, checkpointer=ckpt,
@@ -256,7 +255,7 @@ def stage_pretrain(st: Stages, dataset: Dataset, info: DatasetInfo, log: Log = p
         states, rows = runner.run(loop, states, resume=True)
     pretrain.save_ensemble(ens_path, states, {"task": st.task, "dataset": _data_fingerprint(info)})
     last = next((r for r in reversed(rows) if "return_ensemble" in r), {})
-    write_json(d / "done.json", {"fingerprint": fp, "final_eval": last, "devices": devices})
+    write_json(d / "done.json", {"fingerprint": fp, "final_eval": last})
     log(f"[pretrain] wrote {ens_path}")
     return ens_path
 
@@ -352,7 +351,7 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
         return eval_row(eval_fn(states.agent.actor, eval_keys(e)), states.env_steps)
 
     ckpt = Checkpointer(d / "ckpt")
-    devices = _record_device(d, ckpt)
+    _record_device(d, ckpt)
     loop = runner.EpochLoop(
         name="finetune", n_epochs=cfg.epochs, steps_per_epoch=cfg.updates_per_epoch, epoch_fn=epoch,
         eval_fn=evaluate, eval_every=cfg.eval_every, eval_initial=True, deferred_eval=True,
@@ -363,7 +362,7 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
     with host_worker(eval_on) as worker:
         states, rows = runner.run(loop, states, resume=True)
     write_json(d / "done.json", {"fingerprint": fp, "runs": runs, "device": jax.devices()[0].device_kind,
-                                 "devices": devices, "wall_s": rows[-1]["wall_s"] if rows else 0.0})
+                                 "wall_s": rows[-1]["wall_s"] if rows else 0.0})
     return d
 
 
@@ -442,17 +441,18 @@ def overrides(out: Path, preset: str) -> dict[str, object]:
 
 
 def _stage_devices(out: Path) -> str | None:
-    """Where a folder's finished stages ran, from their done.json: "X" when one device ran
+    """Where a folder's finished stages ran, from their devices.json: "X" when one device ran
     both, else "fine-tuning: X; pretraining: A (epochs 1-620), B (621-1000)"."""
     cfg = json.loads((out / "config.json").read_text()) if (out / "config.json").exists() else {}
     have = {}
     for name, label in (("finetune", "fine-tuning"), ("pretrain", "pretraining")):
-        done = out / name / "done.json"
-        info = json.loads(done.read_text()) if done.exists() else {}
-        if info.get("devices"):
-            n = cfg.get(name, {}).get("epochs") or info["devices"][-1]["first_epoch"]
-            have[label] = format_devices(info["devices"], n)
-        elif info.get("device"):  # fine-tuned before devices.json existed
+        done, rec = out / name / "done.json", out / name / "devices.json"
+        if not done.exists():
+            continue
+        if rec.exists():
+            devices = json.loads(rec.read_text())
+            have[label] = format_devices(devices, cfg.get(name, {}).get("epochs") or devices[-1]["first_epoch"])
+        elif "device" in (info := json.loads(done.read_text())):  # fine-tuned before devices.json existed
             have[label] = info["device"]
     if len(set(have.values())) == 1 and "fine-tuning" in have:
         return have["fine-tuning"]
