@@ -61,9 +61,11 @@ def to_markdown(rows: list[dict], preset: str) -> str:
             ours = "-" if r is None else f"{r['return_mean']:.1f} +- {r['return_std']:.1f} (n={r['n']})"
             out.append(f"{ours} [{paper if paper is not None else '-'}]")
         lines.append(f"| {task} | " + " | ".join(out) + " |")
-    devices = sorted({r["device"] for r in rows})
-    steps = sorted({r["env_steps"] for r in rows})
-    lines += ["", f"Device(s): {', '.join(devices)}; online env steps: {', '.join(map(str, steps))}."]
+    runs = {r["task"]: f"{r['device']}; online env steps: {r['env_steps']}" for r in rows}
+    if len(set(runs.values())) == 1:
+        lines += ["", f"Device(s): {next(iter(runs.values()))}."]
+    else:
+        lines += ["", "Device(s):"] + [f"- {task}: {where}." for task, where in runs.items()]
     if not all(r["comparable"] for r in rows):
         lines += ["", "Some runs use a reduced configuration (see each folder's summary.md): NOT comparable "
                   "to the paper."]

@@ -307,6 +307,9 @@ def test_summary_of_a_folder_with_pretraining_only(tmp_path):
     assert P_.format_devices([{"device": "H100", "first_epoch": 1}, {"device": "H100", "first_epoch": 9}], 20) \
         == "H100"
     assert P_.format_devices([{"device": "H100", "first_epoch": 9}], 20) == "unrecorded (epochs 1-8), H100 (9-20)"
+    three = [{"device": "H200", "first_epoch": 1}, {"device": "H100", "first_epoch": 387},
+             {"device": "H100", "first_epoch": 922}]  # two processes on H100s: one range
+    assert P_.format_devices(three, 1000) == "H200 (epochs 1-386), H100 (387-1000)"
     shutil.rmtree(out / "finetune")
     (out / "pretrain" / "done.json").unlink()
     with pytest.raises(ValueError, match="no finished pretraining and no fine-tuning evaluations yet"):

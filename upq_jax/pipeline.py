@@ -140,9 +140,11 @@ def _record_device(d: Path, ckpt: Checkpointer) -> None:
 
 def format_devices(devices: list[dict], n_epochs: int) -> str:
     """[{"device", "first_epoch"}] -> "A" or "A (epochs 1-620), B (621-1000)"; epochs before
-    the first entry (a stage begun before devices.json existed) are "unrecorded"."""
+    the first entry (a stage begun before devices.json existed) are "unrecorded"; consecutive
+    processes on the same kind of device make one range."""
     if devices and devices[0]["first_epoch"] > 1:
         devices = [{"device": "unrecorded", "first_epoch": 1}, *devices]
+    devices = [x for i, x in enumerate(devices) if i == 0 or x["device"] != devices[i - 1]["device"]]
     if len({x["device"] for x in devices}) <= 1:
         return devices[0]["device"] if devices else "unrecorded"
     ends = [x["first_epoch"] - 1 for x in devices[1:]] + [n_epochs]

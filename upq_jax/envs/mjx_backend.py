@@ -16,8 +16,10 @@ with contextlib.redirect_stdout(io.StringIO()):  # mjx prints a note when warp i
     from mujoco import mjx
 
 # Solver defaults (XML: Newton, 100 iterations, 50 line-search): the fewest Newton iterations
-# that match the XML solver's accuracy against gymnasium on CPU (hopper and halfcheetah fail
-# with 3, walker2d with 4); line-search 2 measured the same as 4.
+# that match the XML solver's accuracy against gymnasium on CPU in float32 (the parity tests'
+# settings). One fewer: hopper's 50-step obs error grows from 8e-6 to 5e-4, walker2d's from
+# 2e-4 to 2e-2, halfcheetah's one-step error from 5e-4 to 1.0 (in float64 halfcheetah
+# converges in 3: 7e-6 over 50 steps, as with 4). Line-search 2 measured the same as 4.
 SOLVER_DEFAULTS = {
     "hopper": (4, 4),
     "walker2d": (5, 4),
