@@ -17,6 +17,9 @@
 # restarts in a new lease, from the carried pretrained ensemble. UPQ_JAX_COMMAND=pretrain
 # stops each task after pretraining (a call that could not finish a fine-tuning sweep wastes
 # nothing on one); the default, run, goes on to fine-tuning and the report.
+# OUT's files are rewritten every UPQ_JAX_PACK_EVERY seconds (default 120) while the tasks run,
+# each through a temporary file and a rename, so a call cut short by the lease (which kills
+# this script before its end) still returns the latest complete logs, folders and checkpoints.
 out=${1:?out dir}; secs=${2:?seconds}; shift 2
 tasks=()
 while [ $# -gt 0 ] && [ "$1" != "--" ]; do tasks+=("$1"); shift; done
@@ -27,17 +30,30 @@ mkdir -p "$out" "$runs"
 for f in "$carry"/runs.tgz "$carry"/ckpt-*.tgz; do
   [ -e "$f" ] && tar -C "$runs" --skip-old-files -xzf "$f" && echo "[table1] unpacked $f"
 done
+lock=$(mktemp)
+pack() { (flock 9; pack_now) 9> "$lock"; }  # the periodic and the final pack never overlap
+pack_now() {  # logs.tgz, runs.tgz, ckpt-<task>.tgz: each written whole, then renamed into place
+  local t p s
+  tar -C "$logs" -czf "$out/logs.tgz.part" . && mv -f "$out/logs.tgz.part" "$out/logs.tgz"
+  tar -C "$runs" --exclude=ckpt -czf "$out/runs.tgz.part" . && mv -f "$out/runs.tgz.part" "$out/runs.tgz"
+  for t in "${tasks[@]}"; do
+    p="$t/paper/pretrain"
+    if [ -e "$runs/$p/done.json" ]; then rm -f "$out/ckpt-$t.tgz"; continue; fi
+    s=$(ls "$runs/$p/ckpt" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -n 1)
+    [ -n "$s" ] && tar -C "$runs" -czf "$out/ckpt-$t.tgz.part" "$p/ckpt/$s" 2>/dev/null \
+      && mv -f "$out/ckpt-$t.tgz.part" "$out/ckpt-$t.tgz" && echo "$t: pretraining checkpoint $s -> $out/ckpt-$t.tgz"
+  done
+  rm -f "$out"/*.part
+}
+pids=()
 for t in "${tasks[@]}"; do
   timeout -s INT "$secs" python3 -m upq_jax "${UPQ_JAX_COMMAND:-run}" --task "$t" --out "$runs/$t/paper" "$@" >> "$logs/$t.log" 2>&1 &
+  pids+=($!)
 done
-wait
+(while sleep "${UPQ_JAX_PACK_EVERY:-120}"; do pack > /dev/null; done) &
+packer=$!
+wait "${pids[@]}"
+kill "$packer" 2>/dev/null
 for t in "${tasks[@]}"; do echo "=== $t"; tr '\r' '\n' < "$logs/$t.log" | grep -v -i "warning\|settotalmass" | tail -n 4; done
 python3 experiments/table1.py --collect-only --results "$runs" --tasks "${tasks[@]}" --out "$logs/tables" | tail -n 12
-tar -C "$logs" -czf "$out/logs.tgz" .
-tar -C "$runs" --exclude=ckpt -czf "$out/runs.tgz" .
-for t in "${tasks[@]}"; do
-  p="$t/paper/pretrain"
-  [ -e "$runs/$p/done.json" ] && continue
-  s=$(ls "$runs/$p/ckpt" 2>/dev/null | grep -E '^[0-9]+$' | sort -n | tail -n 1)
-  [ -n "$s" ] && tar -C "$runs" -czf "$out/ckpt-$t.tgz" "$p/ckpt/$s" && echo "[table1] $t: pretraining checkpoint $s -> $out/ckpt-$t.tgz"
-done
+pack | sed 's/^/[table1] /'
