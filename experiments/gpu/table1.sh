@@ -24,6 +24,7 @@ out=${1:?out dir}; secs=${2:?seconds}; shift 2
 tasks=()
 while [ $# -gt 0 ] && [ "$1" != "--" ]; do tasks+=("$1"); shift; done
 [ "${1:-}" = "--" ] && shift
+[ ${#tasks[@]} -gt 0 ] || { echo "usage: table1.sh OUT SECONDS TASK [TASK ...] -- [run options]" >&2; exit 2; }
 runs=${UPQ_JAX_RUNS:-/tmp/runs}; carry=${UPQ_JAX_CARRY:-.runs}
 logs=$(mktemp -d)
 mkdir -p "$out" "$runs"
