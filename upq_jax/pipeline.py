@@ -145,7 +145,7 @@ def format_devices(devices: list[dict], n_epochs: int) -> str:
     if devices and devices[0]["first_epoch"] > 1:
         devices = [{"device": "unrecorded", "first_epoch": 1}, *devices]
     devices = [x for i, x in enumerate(devices) if i == 0 or x["device"] != devices[i - 1]["device"]]
-    if len({x["device"] for x in devices}) <= 1:
+    if len(devices) <= 1:
         return devices[0]["device"] if devices else "unrecorded"
     ends = [x["first_epoch"] - 1 for x in devices[1:]] + [n_epochs]
     return ", ".join(f"{x['device']} ({'epochs ' if i == 0 else ''}{x['first_epoch']}-{end})"
@@ -363,8 +363,7 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
     )
     with host_worker(eval_on) as worker:
         states, rows = runner.run(loop, states, resume=True)
-    write_json(d / "done.json", {"fingerprint": fp, "runs": runs, "device": jax.devices()[0].device_kind,
-                                 "wall_s": rows[-1]["wall_s"] if rows else 0.0})
+    write_json(d / "done.json", {"fingerprint": fp, "runs": runs, "wall_s": rows[-1]["wall_s"] if rows else 0.0})
     return d
 
 
