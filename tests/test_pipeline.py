@@ -3,7 +3,9 @@
 import json
 import re
 import shutil
+import sys
 
+import mujoco
 import numpy as np
 import pytest
 
@@ -37,7 +39,11 @@ def run(args, capsys=None):
 
 
 def test_run_end_to_end_then_cached(tmp_path, monkeypatch, capsys):
-    """A fresh machine: no dataset anywhere, so it is generated from the committed hopper policy."""
+    """A fresh machine: no dataset anywhere, so it is generated from the committed hopper policy.
+    Without MJX installed (the default backends are C MuJoCo: GPU calls carry no MJX wheel)."""
+    monkeypatch.delattr(mujoco, "mjx", raising=False)
+    for name in ("mujoco.mjx", "upq_jax.envs.mjx_backend"):
+        monkeypatch.setitem(sys.modules, name, None)  # any import of them raises ImportError
     monkeypatch.setenv("UPQ_JAX_DATA_DIR", str(tmp_path / "cache"))
     monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path / "no_d4rl"))
     out = tmp_path / "res"

@@ -1,10 +1,13 @@
 """The epoch loop: resume gives the same result as an uninterrupted run; NaN stops with a clear message."""
 
 import json
+import os
+import signal
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import orbax.checkpoint as ocp
 import pytest
 
 from upq_jax import runner
@@ -54,6 +57,28 @@ def test_ctrl_c_checkpoints_the_last_finished_epoch_and_resume_matches(tmp_path)
     resumed, rows = runner.run(_toy_loop(tmp_path / "b", 5, ckpt_every=10), _init(), resume=True)
     np.testing.assert_array_equal(full["w"], resumed["w"])
     assert [r["epoch"] for r in rows] == [1, 2, 3, 4, 5]
+
+
+def test_ctrl_c_during_a_checkpoint_write_stops_at_that_whole_checkpoint(tmp_path, monkeypatch):
+    """A real SIGINT delivered while epoch 2's checkpoint is being written: the write completes,
+    the run stops with the one-line message naming it, and resuming matches an uninterrupted run."""
+    full, _ = runner.run(_toy_loop(tmp_path / "a", 5), _init())
+    real_save, steps = ocp.CheckpointManager.save, []
+
+    def save_interrupted_at_2(self, step, *a, **k):
+        steps.append(step)
+        if steps == [1, 2]:
+            os.kill(os.getpid(), signal.SIGINT)  # handled at the next bytecode: inside the write
+        return real_save(self, step, *a, **k)
+
+    monkeypatch.setattr(ocp.CheckpointManager, "save", save_interrupted_at_2)
+    with pytest.raises(runner.Interrupted, match=r"interrupted after 2 of 5 epochs; last checkpoint: .*ckpt/2;"):
+        runner.run(_toy_loop(tmp_path / "b", 5), _init())
+    monkeypatch.setattr(ocp.CheckpointManager, "save", real_save)
+    assert steps == [1, 2], f"the interrupted write must complete once, not be redone: {steps}"
+    assert sorted(p.name for p in (tmp_path / "b" / "ckpt").iterdir()) == ["1", "2"]
+    resumed, _ = runner.run(_toy_loop(tmp_path / "b", 5), _init(), resume=True)
+    np.testing.assert_array_equal(full["w"], resumed["w"])
 
 
 def test_nan_stops_with_step_and_checkpoint(tmp_path):

@@ -1,15 +1,20 @@
 """Resumable checkpoints (orbax) and small atomic files: the only disk I/O of the training floors.
 
 orbax writes each step into a temporary folder and renames it when complete, so a crash
-never leaves a checkpoint that restores as valid. Typed PRNG keys are stored as their raw
-uint32 data and re-wrapped on restore.
+never leaves a checkpoint that restores as valid. A Ctrl-C (SIGINT) that arrives while a
+checkpoint or file is being written is held until the write is complete, then raised, so
+an interrupted run always stops at a whole checkpoint. Typed PRNG keys are stored as their
+raw uint32 data and re-wrapped on restore.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import signal
 import tempfile
+import threading
 from pathlib import Path
 from typing import Any
 
@@ -31,6 +36,24 @@ def _from_raw(raw, like):
     return jax.tree.map(lambda r, x: jax.random.wrap_key_data(r) if _is_key(x) else r, raw, like)
 
 
+@contextlib.contextmanager
+def sigint_held():
+    """Hold a SIGINT that arrives inside the block; raise it as KeyboardInterrupt at the end
+    (after the block completes). Only the main thread receives signals; elsewhere a no-op."""
+    if threading.current_thread() is not threading.main_thread() or \
+            signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
+        yield
+        return
+    held = []
+    signal.signal(signal.SIGINT, lambda signum, frame: held.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+    if held:
+        raise KeyboardInterrupt
+
+
 class Checkpointer:
     """Keeps the latest `max_to_keep` checkpoints of a pytree plus a JSON dict per step."""
 
@@ -50,15 +73,17 @@ class Checkpointer:
         return self.directory / str(step)
 
     def save(self, step: int, state, extra: dict[str, Any] | None = None) -> Path:
-        self._manager.save(
-            step,
-            args=ocp.args.Composite(
-                state=ocp.args.StandardSave(_to_raw(state)),
-                extra=ocp.args.JsonSave(extra or {}),
-            ),
-            force=True,
-        )
-        self._manager.wait_until_finished()
+        """Write step `step` whole (a Ctrl-C meanwhile is raised once it is on disk)."""
+        with sigint_held():
+            self._manager.save(
+                step,
+                args=ocp.args.Composite(
+                    state=ocp.args.StandardSave(_to_raw(state)),
+                    extra=ocp.args.JsonSave(extra or {}),
+                ),
+                force=True,
+            )
+            self._manager.wait_until_finished()
         return self.path(step)
 
     def restore(self, step: int, like) -> tuple[Any, dict[str, Any]]:

@@ -20,6 +20,8 @@
 # OUT's files are rewritten every UPQ_JAX_PACK_EVERY seconds (default 120) while the tasks run,
 # each through a temporary file and a rename, so a call cut short by the lease (which kills
 # this script before its end) still returns the latest complete logs, folders and checkpoints.
+# Each task's log ends with its exit status and the script's elapsed seconds then (timing.txt
+# in logs.tgz: when the tasks ended and the tables were made): what a call needs beyond SECONDS.
 out=${1:?out dir}; secs=${2:?seconds}; shift 2
 tasks=()
 while [ $# -gt 0 ] && [ "$1" != "--" ]; do tasks+=("$1"); shift; done
@@ -48,7 +50,9 @@ pack_now() {  # logs.tgz, runs.tgz, ckpt-<task>.tgz: each written whole, then re
 }
 pids=()
 for t in "${tasks[@]}"; do
-  timeout -s INT "$secs" python3 -m upq_jax "${UPQ_JAX_COMMAND:-run}" --task "$t" --out "$runs/$t/paper" "$@" >> "$logs/$t.log" 2>&1 &
+  # SIGINT after SECONDS (the run checkpoints and exits); SIGKILL if it is still there 90 s later
+  (timeout -s INT -k 90 "$secs" python3 -m upq_jax "${UPQ_JAX_COMMAND:-run}" --task "$t" --out "$runs/$t/paper" "$@"
+   echo "[table1] $t: exit status $? at ${SECONDS} s") >> "$logs/$t.log" 2>&1 &
   pids+=($!)
 done
 (while sleep "${UPQ_JAX_PACK_EVERY:-120}"; do pack > /dev/null; done) &
@@ -56,5 +60,8 @@ packer=$!
 wait "${pids[@]}"
 kill "$packer" 2>/dev/null
 for t in "${tasks[@]}"; do echo "=== $t"; tr '\r' '\n' < "$logs/$t.log" | grep -v -i "warning\|settotalmass" | tail -n 4; done
+echo "[table1] tasks ended at ${SECONDS} s" | tee -a "$logs/timing.txt"
 python3 experiments/table1.py --collect-only --results "$runs" --tasks "${tasks[@]}" --out "$logs/tables" | tail -n 12
+echo "[table1] tables made at ${SECONDS} s" | tee -a "$logs/timing.txt"
 pack | sed 's/^/[table1] /'
+echo "[table1] packed at ${SECONDS} s"
