@@ -50,8 +50,8 @@ pack_now() {  # logs.tgz, runs.tgz, ckpt-<task>.tgz: each written whole, then re
 }
 pids=()
 for t in "${tasks[@]}"; do
-  # SIGINT after SECONDS (the run checkpoints and exits); SIGKILL if it is still there 90 s later
-  (timeout -s INT -k 90 "$secs" python3 -m upq_jax "${UPQ_JAX_COMMAND:-run}" --task "$t" --out "$runs/$t/paper" "$@"
+  # SIGINT after SECONDS (the run checkpoints and exits); SIGKILL if it is still there 45 s later
+  (timeout -s INT -k 45 "$secs" python3 -m upq_jax "${UPQ_JAX_COMMAND:-run}" --task "$t" --out "$runs/$t/paper" "$@"
    echo "[table1] $t: exit status $? at ${SECONDS} s") >> "$logs/$t.log" 2>&1 &
   pids+=($!)
 done
