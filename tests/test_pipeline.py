@@ -320,3 +320,27 @@ def test_summary_of_a_folder_with_pretraining_only(tmp_path):
     (out / "pretrain" / "done.json").unlink()
     with pytest.raises(ValueError, match="no finished pretraining and no fine-tuning evaluations yet"):
         summary(pre)
+
+
+def test_stage_devices_line_from_the_stage_records(tmp_path):
+    """The summary's device line: from devices.json (merged, with epoch ranges when a stage moved),
+    from an old fine-tuning done.json's "device" where devices.json predates the folder."""
+    from upq_jax import pipeline as P_
+
+    out = tmp_path / "f"
+    for stage in ("pretrain", "finetune"):
+        (out / stage).mkdir(parents=True)
+        (out / stage / "done.json").write_text("{}")
+    (out / "config.json").write_text(json.dumps({"pretrain": {"epochs": 1000}, "finetune": {"epochs": 200}}))
+    write = lambda stage, devs: (out / stage / "devices.json").write_text(json.dumps(  # noqa: E731
+        [{"device": d, "first_epoch": e} for d, e in devs]))
+    write("pretrain", [("H200", 1), ("H200", 375)])
+    write("finetune", [("H200", 1), ("H200", 152)])
+    assert P_._stage_devices(out) == "H200"
+    write("pretrain", [("H200", 1), ("H100", 387), ("H100", 922)])
+    assert P_._stage_devices(out) == "fine-tuning: H200; pretraining: H200 (epochs 1-386), H100 (387-1000)"
+    (out / "finetune" / "devices.json").unlink()  # fine-tuned before devices.json existed
+    (out / "finetune" / "done.json").write_text(json.dumps({"device": "H100"}))
+    assert P_._stage_devices(out) == "fine-tuning: H100; pretraining: H200 (epochs 1-386), H100 (387-1000)"
+    (out / "finetune" / "done.json").write_text("{}")  # no record at all: pretraining alone is named
+    assert P_._stage_devices(out) == "pretraining: H200 (epochs 1-386), H100 (387-1000)"
