@@ -55,10 +55,13 @@ for t in "${tasks[@]}"; do
    echo "[table1] $t: exit status $? at ${SECONDS} s") >> "$logs/$t.log" 2>&1 &
   pids+=($!)
 done
-(while sleep "${UPQ_JAX_PACK_EVERY:-120}"; do pack > /dev/null; done) &
+# The saver's output goes to /dev/null: its sleep would otherwise hold the script's stdout open
+# after the end (a `| tail` would then wait up to UPQ_JAX_PACK_EVERY seconds for it); it and
+# its sleep are stopped once the tasks end.
+(while sleep "${UPQ_JAX_PACK_EVERY:-120}"; do pack; done) > /dev/null 2>&1 &
 packer=$!
 wait "${pids[@]}"
-kill "$packer" 2>/dev/null
+pkill -P "$packer" 2>/dev/null; kill "$packer" 2>/dev/null
 for t in "${tasks[@]}"; do echo "=== $t"; tr '\r' '\n' < "$logs/$t.log" | grep -v -i "warning\|settotalmass" | tail -n 4; done
 echo "[table1] tasks ended at ${SECONDS} s" | tee -a "$logs/timing.txt"
 python3 experiments/table1.py --collect-only --results "$runs" --tasks "${tasks[@]}" --out "$logs/tables" | tail -n 12
