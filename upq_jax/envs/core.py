@@ -134,7 +134,11 @@ class Env:
 @functools.cache
 def _make(env_name: str, backend: str, max_episode_steps: int, options: tuple) -> Env:
     if backend == "mjx":
-        from upq_jax.envs.mjx_backend import MjxBackend as cls
+        try:
+            from upq_jax.envs.mjx_backend import MjxBackend as cls
+        except ImportError as e:
+            raise ImportError(f"the 'mjx' backend needs the mujoco-mjx package ({e}); "
+                              "the 'mujoco' backend (C MuJoCo) does not") from None
     else:
         from upq_jax.envs.mujoco_backend import MujocoBackend as cls
     impl = cls(env_name, **dict(options))
