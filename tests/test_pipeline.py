@@ -44,10 +44,10 @@ def test_run_end_to_end_then_cached(tmp_path, monkeypatch, capsys):
     monkeypatch.delattr(mujoco, "mjx", raising=False)
     for name in ("mujoco.mjx", "upq_jax.envs.mjx_backend"):
         monkeypatch.setitem(sys.modules, name, None)  # any import of them raises ImportError
-    from upq_jax.envs import make_env
+    from upq_jax.envs import core
 
     with pytest.raises(ImportError, match="the 'mjx' backend needs the mujoco-mjx package"):
-        make_env("hopper", "mjx", iterations=3)  # options unseen so far: not a cached Env
+        core._make.__wrapped__("hopper", "mjx", 1000, ())  # make_env, past its cache of made Envs
     monkeypatch.setenv("UPQ_JAX_DATA_DIR", str(tmp_path / "cache"))
     monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path / "no_d4rl"))
     out = tmp_path / "res"

@@ -2,9 +2,10 @@
 
 orbax writes each step into a temporary folder and renames it when complete, so a crash
 never leaves a checkpoint that restores as valid. A Ctrl-C (SIGINT) that arrives while a
-checkpoint or file is being written is held until the write is complete, then raised, so
-an interrupted run always stops at a whole checkpoint. Typed PRNG keys are stored as their
-raw uint32 data and re-wrapped on restore.
+checkpoint is being written is held until the write is complete, then raised, so an
+interrupted run stops at a whole checkpoint rather than redoing it. Small files go through a
+temporary file and a rename (an interrupted write leaves the old file). Typed PRNG keys are
+stored as their raw uint32 data and re-wrapped on restore.
 """
 
 from __future__ import annotations
@@ -38,8 +39,9 @@ def _from_raw(raw, like):
 
 @contextlib.contextmanager
 def sigint_held():
-    """Hold a SIGINT that arrives inside the block; raise it as KeyboardInterrupt at the end
-    (after the block completes). Only the main thread receives signals; elsewhere a no-op."""
+    """Hold a SIGINT that arrives inside the block; raise it as KeyboardInterrupt once the block
+    completes. A no-op outside the main thread (the only one Python delivers signals to) and
+    where a handler other than Python's default is installed (it is left to act)."""
     if threading.current_thread() is not threading.main_thread() or \
             signal.getsignal(signal.SIGINT) is not signal.default_int_handler:
         yield
