@@ -139,6 +139,26 @@ def bench_pretrain(n_agents: tuple[int, ...] = (4,), steps: int = 1000, batch: i
     return records
 
 
+def finetune_inputs(runs: int, loop, env_name: str = "hopper", backend: str = "mujoco", hidden=(256, 256),
+                    size: int = 1_000_000, epochs: int = 200):
+    """(env, spec, offline [size], states [runs], hparams [runs]) of a benchmark sweep: a freshly
+    initialised 4-member agent, a random dataset, betas 0, 0.01, 0.02, ... (speed does not
+    depend on the values), an online ring for `epochs` epochs of `loop.env_steps` steps."""
+    from upq_jax import density
+    from upq_jax import finetune as F
+    from upq_jax.envs import make_env
+
+    env = make_env(env_name, backend)
+    spec = AgentSpec(env.obs_dim, env.action_dim, tuple(hidden))
+    offline = random_dataset(jax.random.key(0), env.obs_dim, env.action_dim, size).transitions
+    agent = upq.init(jax.random.key(1), upq.UPQConfig(spec, 4))
+    states = F.init_runs(jax.random.split(jax.random.key(2), runs), agent, offline, env, loop,
+                         capacity=epochs * loop.env_steps)
+    hps = pytree.stack([F.FinetuneHParams(upq.UPQHParams.create(env.action_dim, beta=0.01 * i),
+                                          density.DensityHParams.create()) for i in range(runs)])
+    return env, spec, offline, states, hps
+
+
 def bench_finetune(runs: tuple[int, ...] = (1, 16), env_name: str = "hopper", backend: str = "mujoco",
                    env_steps: int = 1000, updates: int = 1000, eval_episodes: int = 10,
                    hidden=(256, 256), size: int = 1_000_000, epochs: int = 200, repeats: int = 2,
@@ -149,22 +169,13 @@ def bench_finetune(runs: tuple[int, ...] = (1, 16), env_name: str = "hopper", ba
     evaluates the policy it starts from, during its collection (`epoch_eval_s`, eval_on
     "collect") or on the host CPU in a worker thread while it runs (`epoch_host_eval_s`,
     eval_on "host"). `phases` picks the split's parts to time (the whole epoch always is)."""
-    from upq_jax import density, upq
     from upq_jax import finetune as F
-    from upq_jax.envs import make_env
 
-    env = make_env(env_name, backend)
-    spec = AgentSpec(env.obs_dim, env.action_dim, tuple(hidden))
-    offline = random_dataset(jax.random.key(0), env.obs_dim, env.action_dim, size).transitions
-    agent = upq.init(jax.random.key(1), upq.UPQConfig(spec, 4))
     loop = F.LoopConfig(env_steps=env_steps, updates=updates, eval_episodes=eval_episodes)
     uniform = dataclasses.replace(loop, sampling="uniform")
     records = []
     for r in runs:
-        states = F.init_runs(jax.random.split(jax.random.key(2), r), agent, offline, env, loop,
-                             capacity=epochs * env_steps)
-        hps = pytree.stack([F.FinetuneHParams(upq.UPQHParams.create(env.action_dim, beta=0.01 * i),
-                                              density.DensityHParams.create()) for i in range(r)])
+        env, spec, offline, states, hps = finetune_inputs(r, loop, env_name, backend, hidden, size, epochs)
         eval_keys = jax.random.split(jax.random.key(3), r)
         rec = {"bench": "finetune", "runs": r, "env": env_name, "backend": backend, "env_steps": env_steps,
                "updates": updates, "eval_episodes": eval_episodes, "hidden": list(hidden)}

@@ -1,0 +1,118 @@
+"""Where the learners' device time goes: jax.profiler traces of the fine-tuning learner (R runs
+vmapped) and of the 4-agent CQL epoch, summed per kernel on the device's streams.
+
+    source experiments/gpu/setup.sh
+    python3 experiments/gpu/profile.py OUT.json [--runs 1 16] [--updates 200] [--keep-traces DIR]
+
+One JSON record per program: wall seconds of the traced calls, the device's busy time (the sum
+of kernel durations on its busiest stream) and the top kernels by total time, with counts.
+The traces themselves (tens of MB) stay on the machine unless --keep-traces names a folder.
+On a CPU-only machine the same runs with host events instead of kernels (a smoke test).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import gzip
+import json
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import jax
+
+from upq_jax import bench
+
+
+def summarize_trace(path: Path, top: int = 30) -> dict:
+    """perfetto_trace.json.gz -> {process: {busy_s, events, top: [{name, total_s, count}]}} for
+    the device processes (every process when the trace has no device one)."""
+    with gzip.open(path) as f:
+        trace = json.load(f)
+    events = trace["traceEvents"] if isinstance(trace, dict) else trace
+    names = {e["pid"]: e["args"]["name"] for e in events if e.get("ph") == "M" and e.get("name") == "process_name"}
+    device_pids = {p for p, n in names.items() if "device" in n.lower()} or set(names)
+    per_proc: dict = collections.defaultdict(lambda: {"by_name": collections.Counter(),
+                                                      "count": collections.Counter(),
+                                                      "by_thread": collections.Counter()})
+    for e in events:
+        if e.get("ph") != "X" or e.get("pid") not in device_pids:
+            continue
+        p = per_proc[names[e["pid"]]]
+        dur = float(e.get("dur", 0.0)) * 1e-6
+        p["by_name"][e["name"]] += dur
+        p["count"][e["name"]] += 1
+        p["by_thread"][e.get("tid")] += dur
+    return {
+        proc: {
+            "busy_s": max(p["by_thread"].values(), default=0.0),
+            "events": sum(p["count"].values()),
+            "top": [{"name": n[:160], "total_s": round(t, 6), "count": p["count"][n]}
+                    for n, t in p["by_name"].most_common(top)],
+        }
+        for proc, p in per_proc.items()
+    }
+
+
+def profile(name: str, fn, calls: int, keep: Path | None) -> dict:
+    """Trace `calls` calls of the compiled-and-warmed `fn` and summarise the trace."""
+    jax.block_until_ready(fn())
+    jax.block_until_ready(fn())
+    tmp = Path(tempfile.mkdtemp(prefix=f"trace_{name}_"))
+    t0 = time.perf_counter()
+    with jax.profiler.trace(str(tmp), create_perfetto_trace=True):
+        for _ in range(calls):
+            jax.block_until_ready(fn())
+    wall = time.perf_counter() - t0
+    (path,) = tmp.rglob("perfetto_trace.json.gz")
+    rec = {"program": name, "calls": calls, "wall_s": wall, "processes": summarize_trace(path)}
+    if keep is not None:
+        keep.mkdir(parents=True, exist_ok=True)
+        shutil.copy(path, keep / f"{name}.perfetto_trace.json.gz")
+    shutil.rmtree(tmp, ignore_errors=True)
+    return rec
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("out", help="JSON lines file to append the records to")
+    ap.add_argument("--runs", type=int, nargs="+", default=[1, 16], help="fine-tuning runs vmapped")
+    ap.add_argument("--updates", type=int, default=200, help="updates per traced call (a short epoch)")
+    ap.add_argument("--calls", type=int, default=2)
+    ap.add_argument("--size", type=int, default=1_000_000, help="offline dataset size")
+    ap.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
+    ap.add_argument("--keep-traces", type=Path, default=None)
+    a = ap.parse_args(argv)
+
+    from upq_jax import cql, pretrain
+    from upq_jax import finetune as F
+
+    records = []
+    loop = F.LoopConfig(env_steps=a.updates, updates=a.updates, eval_episodes=1)
+    for r in a.runs:
+        env, spec, offline, states, hps = bench.finetune_inputs(r, loop, hidden=tuple(a.hidden), size=a.size)
+        train = F.make_epoch_fn(env, loop, "train")
+        records.append(profile(f"finetune_train_{r}runs", lambda t=train, s=states, h=hps: t(s, h, offline, 1),
+                               a.calls, a.keep_traces))
+    spec = bench.AgentSpec(env.obs_dim, env.action_dim, tuple(a.hidden))
+    data = bench.random_dataset(jax.random.key(0), env.obs_dim, env.action_dim, a.size)
+    hp = cql.CQLHParams.create(env.action_dim)
+    agents = pretrain.init_agents(jax.random.key(1), cql.CQLConfig(spec), 4)
+    keys = jax.random.split(jax.random.key(2), 4)
+    epoch = pretrain.make_epoch_fn(a.updates, 256)
+    records.append(profile("cql_epoch_4agents", lambda: epoch(agents, keys, data, hp), a.calls, a.keep_traces))
+    with open(a.out, "a") as f:
+        for rec in records:
+            rec.update(updates=a.updates, **bench.device_info())
+            f.write(json.dumps(rec) + "\n")
+    for rec in records:
+        for proc, p in rec["processes"].items():
+            print(f"{rec['program']}: wall {rec['wall_s']:.3f} s for {rec['calls']} calls; {proc}: busy "
+                  f"{p['busy_s']:.3f} s, {p['events']} events; top: "
+                  + ", ".join(f"{t['name'][:40]} {t['total_s']:.3f}" for t in p["top"][:5]))
+
+
+if __name__ == "__main__":
+    main()
