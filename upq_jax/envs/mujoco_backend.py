@@ -121,12 +121,15 @@ class MujocoBackend:
         """
         b, nq, nv = action.shape[0], self.nq, self.nv
         packed_in = jnp.concatenate([action, truncate[:, None].astype(jnp.float32), qpos0, qvel0], axis=1)
+        # one operand (the rows, then packed_in's float32 bits): the callback converts each
+        # operand into a jax Array before it runs, which costs more per operand than the copy
+        operand = jnp.concatenate([physics.rows.reshape(b, -1), jax.lax.bitcast_convert_type(packed_in, jnp.uint32)],
+                                  axis=1)
         out_shapes = (
             jax.ShapeDtypeStruct(physics.rows.shape, jnp.uint32),
             jax.ShapeDtypeStruct((b, 2 * (nq + nv) + 2), jnp.float32),
         )
-        rows, out = jax.pure_callback(self._host_step, out_shapes, physics.rows, packed_in,
-                                      vmap_method="broadcast_all")
+        rows, out = jax.pure_callback(self._host_step, out_shapes, operand, vmap_method="broadcast_all")
         qpos, qvel = out[:, :nq], out[:, nq : nq + nv]
         reward, terminated = out[:, nq + nv], out[:, nq + nv + 1] > 0.5
         cur_q, cur_v = out[:, nq + nv + 2 : 2 * nq + nv + 2], out[:, 2 * nq + nv + 2 :]
@@ -176,12 +179,14 @@ class MujocoBackend:
                 best = (min(times), b)
         return best[1]
 
-    def _host_step(self, rows, packed):
-        """rows uint32 [..., nstate, 2], packed f32 [..., A + 1 + nq + nv] (action, truncate,
-        reset qpos, reset qvel) -> (rows, f32 [..., 2 (nq + nv) + 2]: qpos, qvel, reward,
-        terminated, then qpos, qvel after the auto-reset). The callback passes jax Arrays:
-        they become numpy views first, so that no numpy call below dispatches a JAX op."""
-        rows, packed = np.asarray(rows), np.asarray(packed, np.float32)
+    def _host_step(self, operand):
+        """operand uint32 [..., 2 nstate + A + 1 + nq + nv]: the state rows [nstate, 2], then the
+        float32 bits of (action, truncate, reset qpos, reset qvel) -> (rows [..., nstate, 2],
+        f32 [..., 2 (nq + nv) + 2]: qpos, qvel, reward, terminated, then qpos, qvel after the
+        auto-reset). The callback passes a jax Array: it becomes a numpy view first, so that no
+        numpy call below dispatches a JAX op."""
+        operand = np.asarray(operand)
+        rows, packed = operand[..., : 2 * self.nstate], operand[..., 2 * self.nstate :].view(np.float32)
         lead = packed.shape[:-1]
         n, nq, nv, nu = math.prod(lead), self.nq, self.nv, self.nu
         rows = rows_to_f64(rows.reshape(n, self.nstate, 2))
