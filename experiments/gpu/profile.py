@@ -88,6 +88,7 @@ def main(argv=None) -> None:
 
     from upq_jax import cql, pretrain
     from upq_jax import finetune as F
+    from upq_jax.data import Dataset
 
     records = []
     loop = F.LoopConfig(env_steps=a.updates, updates=a.updates, eval_episodes=1)
@@ -96,8 +97,7 @@ def main(argv=None) -> None:
         train = F.make_epoch_fn(env, loop, "train")
         records.append(profile(f"finetune_train_{r}runs", lambda t=train, s=states, h=hps: t(s, h, offline, 1),
                                a.calls, a.keep_traces))
-    spec = bench.AgentSpec(env.obs_dim, env.action_dim, tuple(a.hidden))
-    data = bench.random_dataset(jax.random.key(0), env.obs_dim, env.action_dim, a.size)
+    data = Dataset(offline)  # the sweeps' random dataset, already on the device
     hp = cql.CQLHParams.create(env.action_dim)
     agents = pretrain.init_agents(jax.random.key(1), cql.CQLConfig(spec), 4)
     keys = jax.random.split(jax.random.key(2), 4)
