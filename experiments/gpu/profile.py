@@ -3,10 +3,13 @@ vmapped) and of the 4-agent CQL epoch, summed per kernel on the device's streams
 
     source experiments/gpu/setup.sh
     python3 experiments/gpu/profile.py OUT.json [--runs 1 16] [--updates 200] [--keep-traces DIR]
+                                                [--hlo DIR]
 
 One JSON record per program: wall seconds of the traced calls, the device's busy time (the sum
 of kernel durations on its busiest stream) and the top kernels by total time, with counts.
 The traces themselves (tens of MB) stay on the machine unless --keep-traces names a folder.
+--hlo writes each program's optimised HLO (<program>.hlo.txt.gz), where the kernels' names
+(`gemm_fusion_dot_65`, `loop_add_subtract_fusion`, ...) are defined: what each one computes.
 On a CPU-only machine the same runs with host events instead of kernels (a smoke test).
 """
 
@@ -56,10 +59,16 @@ def summarize_trace(path: Path, top: int = 30) -> dict:
     }
 
 
-def profile(name: str, fn, calls: int, keep: Path | None) -> dict:
-    """Trace `calls` calls of the compiled-and-warmed `fn` and summarise the trace."""
+def profile(name: str, jitted, args: tuple, calls: int, keep: Path | None, hlo: Path | None = None) -> dict:
+    """Trace `calls` calls of the compiled-and-warmed ``jitted(*args)`` and summarise the trace;
+    with `hlo`, also write the optimised HLO of that program there."""
+    fn = lambda: jitted(*args)  # noqa: E731
     jax.block_until_ready(fn())
     jax.block_until_ready(fn())
+    if hlo is not None:
+        hlo.mkdir(parents=True, exist_ok=True)
+        with gzip.open(hlo / f"{name}.hlo.txt.gz", "wt") as f:
+            f.write(jitted.lower(*args).compile().as_text())
     tmp = Path(tempfile.mkdtemp(prefix=f"trace_{name}_"))
     t0 = time.perf_counter()
     with jax.profiler.trace(str(tmp), create_perfetto_trace=True):
@@ -84,6 +93,7 @@ def main(argv=None) -> None:
     ap.add_argument("--size", type=int, default=1_000_000, help="offline dataset size")
     ap.add_argument("--hidden", type=int, nargs="+", default=[256, 256])
     ap.add_argument("--keep-traces", type=Path, default=None)
+    ap.add_argument("--hlo", type=Path, default=None, help="folder for each program's optimised HLO")
     a = ap.parse_args(argv)
 
     from upq_jax import cql, pretrain
@@ -95,14 +105,14 @@ def main(argv=None) -> None:
     for r in a.runs:
         env, spec, offline, states, hps = bench.finetune_inputs(r, loop, hidden=tuple(a.hidden), size=a.size)
         train = F.make_epoch_fn(env, loop, "train")
-        records.append(profile(f"finetune_train_{r}runs", lambda t=train, s=states, h=hps: t(s, h, offline, 1),
-                               a.calls, a.keep_traces))
+        records.append(profile(f"finetune_train_{r}runs", train, (states, hps, offline, 1), a.calls,
+                               a.keep_traces, a.hlo))
     data = Dataset(offline)  # the sweeps' random dataset, already on the device
     hp = cql.CQLHParams.create(env.action_dim)
     agents = pretrain.init_agents(jax.random.key(1), cql.CQLConfig(spec), 4)
     keys = jax.random.split(jax.random.key(2), 4)
     epoch = pretrain.make_epoch_fn(a.updates, 256)
-    records.append(profile("cql_epoch_4agents", lambda: epoch(agents, keys, data, hp), a.calls, a.keep_traces))
+    records.append(profile("cql_epoch_4agents", epoch, (agents, keys, data, hp), a.calls, a.keep_traces, a.hlo))
     with open(a.out, "a") as f:
         for rec in records:
             rec.update(updates=a.updates, **bench.device_info())

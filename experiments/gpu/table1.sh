@@ -8,6 +8,7 @@
 # device returns at most 8 (16 MiB each): logs.tgz (each task's log and the tables
 # table1-paper.md/.csv, figure2-paper.png), runs.tgz (every folder, checkpoints excluded;
 # finished pretraining stages keep their ensemble.msgpack) and ckpt-<task>.tgz (below).
+# A carried runs.tgz may leave out ensembles that the checkout holds as records (see below).
 # Across leases (the machine's files go with it): an unfinished pretraining stage also leaves
 # OUT/ckpt-<task>.tgz (its latest checkpoint, ~13 MB for 4 agents of 2 x 256). Put the
 # returned runs.tgz / ckpt-*.tgz into the checkout's git-ignored folder $UPQ_JAX_CARRY
@@ -32,6 +33,20 @@ logs=$(mktemp -d)
 mkdir -p "$out" "$runs"
 for f in "$carry"/runs.tgz "$carry"/ckpt-*.tgz; do
   [ -e "$f" ] && tar -C "$runs" --skip-old-files -xzf "$f" && echo "[table1] unpacked $f"
+done
+# A finished pretraining stage may travel without its ensemble (5.6 MB) when the checkout holds
+# it as a record (experiments/results/<lease>/<task>/ensemble.msgpack): it goes back where the
+# run looks for it, its mtime set to done.json's, so the fine-tuning stage's fingerprint (which
+# includes the file's size and mtime) is the same in every lease that restores it.
+for t in "${tasks[@]}"; do
+  p="$runs/$t/paper/pretrain"
+  [ -e "$p/done.json" ] && [ ! -e "$p/ensemble.msgpack" ] || continue
+  e=$(ls experiments/results/*/"$t"/ensemble.msgpack 2>/dev/null | tail -n 1)
+  if [ -n "$e" ]; then
+    cp "$e" "$p/ensemble.msgpack" && touch -r "$p/done.json" "$p/ensemble.msgpack" && echo "[table1] $t: ensemble from $e"
+  else
+    echo "[table1] $t: pretraining is done but its ensemble.msgpack is missing and no record holds one" >&2
+  fi
 done
 lock=$(mktemp)
 pack() { (flock 9; pack_now) 9> "$lock"; }  # the periodic and the final pack never overlap
