@@ -1,14 +1,11 @@
 """experiments/gpu/profile.py's trace summary: device kernels summed per name, busiest stream."""
 
 import gzip
-import importlib.util
 import json
-from pathlib import Path
 
-_spec = importlib.util.spec_from_file_location(
-    "profile_gpu", Path(__file__).parents[1] / "experiments" / "gpu" / "profile.py")
-profile_gpu = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(profile_gpu)
+from scripts import load_script
+
+profile_gpu = load_script("experiments/gpu/profile.py", "profile_gpu")
 
 
 def test_summary_sums_device_kernels_per_name_and_takes_the_busiest_stream(tmp_path):

@@ -1,11 +1,8 @@
 """experiments/table1.py's Markdown table: the paper's values beside ours, and where each ran."""
 
-import importlib.util
-from pathlib import Path
+from scripts import load_script
 
-_spec = importlib.util.spec_from_file_location("table1", Path(__file__).parents[1] / "experiments" / "table1.py")
-table1 = importlib.util.module_from_spec(_spec)
-_spec.loader.exec_module(table1)
+table1 = load_script("experiments/table1.py", "table1")
 
 
 def _row(task, method, device, env_steps, ret=100.0):

@@ -1,0 +1,58 @@
+"""experiments/gpu/table1.sh's carry handling: a finished pretraining stage that travelled
+without its ensemble gets it back from the checkout's record, with done.json's mtime."""
+
+import os
+import shutil
+import subprocess
+import tarfile
+
+import pytest
+from scripts import ROOT
+
+pytestmark = pytest.mark.skipif(not all(shutil.which(t) for t in ("bash", "flock", "timeout", "tar")),
+                                reason="table1.sh needs bash, flock, timeout and tar")
+
+
+def _run_table1(tmp_path, tasks, records: dict[str, bytes]):
+    """A checkout-like folder with `records` (task -> ensemble bytes) under experiments/results,
+    a carried runs.tgz whose tasks have finished pretraining stages without ensembles, and a
+    python3 that does nothing; returns (runs folder, the script's stderr)."""
+    work, stage = tmp_path / "checkout", tmp_path / "stage"
+    for task, blob in records.items():
+        rec = work / "experiments" / "results" / "lease-x" / task
+        rec.mkdir(parents=True)
+        (rec / "ensemble.msgpack").write_bytes(blob)
+    for task in tasks:
+        pre = stage / task / "paper" / "pretrain"
+        pre.mkdir(parents=True)
+        (pre / "stage.json").write_text('{"fingerprint": "f"}')
+        (pre / "done.json").write_text('{"fingerprint": "f"}')
+        os.utime(pre / "done.json", (1_700_000_000, 1_700_000_000))
+    (work / ".runs").mkdir(parents=True)
+    with tarfile.open(work / ".runs" / "runs.tgz", "w:gz") as tar:
+        for task in tasks:
+            tar.add(stage / task, arcname=task)
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "python3").write_text("#!/bin/sh\nexit 0\n")
+    (bin_dir / "python3").chmod(0o755)
+    env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "UPQ_JAX_RUNS": str(tmp_path / "runs"),
+           "UPQ_JAX_CARRY": ".runs"}
+    proc = subprocess.run(["bash", str(ROOT / "experiments" / "gpu" / "table1.sh"), str(tmp_path / "out"), "5",
+                           *tasks], cwd=work, env=env, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    return tmp_path / "runs", proc.stderr
+
+
+def test_a_finished_stage_gets_its_ensemble_back_from_the_record(tmp_path):
+    runs, _ = _run_table1(tmp_path, ["hopper-medium"], {"hopper-medium": b"ENSEMBLE", "walker2d-medium": b"OTHER"})
+    pre = runs / "hopper-medium" / "paper" / "pretrain"
+    assert (pre / "ensemble.msgpack").read_bytes() == b"ENSEMBLE"
+    # the fine-tuning fingerprint includes the file's mtime: the same in every lease
+    assert os.stat(pre / "ensemble.msgpack").st_mtime == os.stat(pre / "done.json").st_mtime == 1_700_000_000
+
+
+def test_a_finished_stage_without_any_record_is_reported(tmp_path):
+    runs, err = _run_table1(tmp_path, ["hopper-medium"], {"walker2d-medium": b"OTHER"})
+    assert not (runs / "hopper-medium" / "paper" / "pretrain" / "ensemble.msgpack").exists()
+    assert "hopper-medium: pretraining is done but its ensemble.msgpack is missing" in err
