@@ -371,6 +371,29 @@ def test_resolution_order(home, monkeypatch, tmp_path):
         resolve(dataset_path=tmp_path / "absent.hdf5")  # an explicit path never falls back
 
 
+def test_an_out_of_date_cache_is_generated_again(home):
+    """`cache_check` names what changed; the file is then remade, or refused without generate_fn."""
+    made, logs = [], []
+
+    def generate(task, path):
+        made.append(path)
+        write_d4rl(path, rows(dims=HOPPER, reward=float(len(made))), {"generator": "test"})
+
+    stale = {"reason": None}
+    resolve = lambda **kw: resolve_dataset("hopper-medium", log=logs.append, dims=HOPPER,  # noqa: E731
+                                           cache_check=lambda p: stale["reason"], **kw)
+    ds, _ = resolve(generate_fn=generate)
+    assert len(made) == 1 and float(ds.transitions.reward[0]) == 1.0
+    assert float(resolve(generate_fn=generate)[0].transitions.reward[0]) == 1.0 and len(made) == 1  # current
+    stale["reason"] = "policy_sha256 'a', expected 'b'"
+    logs.clear()
+    ds, info = resolve(generate_fn=generate)
+    assert len(made) == 2 and float(ds.transitions.reward[0]) == 2.0 and info.source == "generated"
+    assert "is out of date (policy_sha256 'a', expected 'b'); generating it again" in logs[0]
+    with pytest.raises(DatasetError, match=r"out of date \(policy_sha256 'a', expected 'b'\); delete it"):
+        resolve()
+
+
 def test_resolution_errors(home, tmp_path):
     with pytest.raises(ValueError, match="unknown task"):
         resolve_dataset("hopper-nonsense", log=lambda s: None, dims=HOPPER)

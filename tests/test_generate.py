@@ -2,19 +2,22 @@
 
 from __future__ import annotations
 
+import shutil
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from upq_jax import pytree
-from upq_jax.data import d4rl_filename, read_d4rl, to_transitions
+from upq_jax.data import d4rl_filename, read_d4rl, to_transitions, write_d4rl
 from upq_jax.distributions import tanh_gaussian_log_prob
 from upq_jax.envs import make_env
 from upq_jax.envs.spec import SPECS
 from upq_jax.generate import (
     bench_generate,
     build_dataset,
+    cache_mismatch,
     default_num_envs,
     default_size,
     describe,
@@ -301,6 +304,28 @@ def test_medium_expert_is_medium_then_expert(policies, tmp_path):
     build_dataset("hopper-medium-expert", path, size=300, num_envs=2, policy_dir=policies, **kw)
     assert (tmp_path / d4rl_filename("hopper", "medium")).read_bytes() == before
     assert read_d4rl(path)[1]["size"] == 600 and sum("other settings" in s for s in logs) == 2
+    check = lambda **kw: cache_mismatch("hopper-medium-expert", path, **{"size": 300, "num_envs": 2,  # noqa: E731
+                                                                          "policy_dir": policies, **kw})
+    assert check() is None
+    assert check(size=500) == "size 600, expected 1000" and check(seed=2) == "seed 0, expected 2"
+
+
+def test_cache_mismatch_names_what_changed(medium, policies, tmp_path):
+    path, rows, _ = medium
+    check = lambda **kw: cache_mismatch("hopper-medium", path, **{"size": 2500, "num_envs": 3,  # noqa: E731
+                                                                   "policy_dir": policies, **kw})
+    assert check() is None
+    assert check(seed=1) == "seed 0, expected 1"
+    assert check(backend="mjx") == "backend 'mujoco', expected 'mjx'"
+    # a new behaviour policy (another file, so another sha256) makes the dataset out of date
+    newer = tmp_path / "policies"
+    shutil.copytree(policies, newer)
+    spec = AgentSpec(11, 3, HIDDEN)
+    save_policy(newer, "hopper", "medium", spec, _actor(spec, 99, -1.0), {"env_steps": 2000, "eval_return": 1.0})
+    assert check(policy_dir=newer).startswith("policy_sha256 '")
+    # a file this generator did not make is not judged
+    foreign = write_d4rl(tmp_path / d4rl_filename("hopper", "medium"), rows, {"generator": "someone"})
+    assert cache_mismatch("hopper-medium", foreign, policy_dir=policies) is None
 
 
 def test_describe_and_bench(medium, policies):

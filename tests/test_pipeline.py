@@ -348,3 +348,33 @@ def test_stage_devices_line_from_the_stage_records(tmp_path):
     assert P_._stage_devices(out) == "fine-tuning: H100; pretraining: H200 (epochs 1-386), H100 (387-1000)"
     (out / "finetune" / "done.json").write_text("{}")  # no record at all: pretraining alone is named
     assert P_._stage_devices(out) == "pretraining: H200 (epochs 1-386), H100 (387-1000)"
+
+
+def test_generated_datasets_of_other_settings_get_their_own_folders(tmp_path, monkeypatch, hopper_file):
+    """--data.size / seed / backend pick a folder of their own, so a non-default dataset never
+    shadows the default one (nor the other way round)."""
+    from pathlib import Path
+
+    from upq_jax import config as C
+    from upq_jax import generate
+    from upq_jax import pipeline as PL
+
+    monkeypatch.setenv("UPQ_JAX_DATA_DIR", str(tmp_path / "cache"))
+    monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path / "no-d4rl"))
+    made = []
+
+    def fake_build(task, path, **kw):
+        made.append((Path(path), kw["seed"], kw["backend"], kw["size"]))
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy(hopper_file, path)
+
+    monkeypatch.setattr(generate, "build_dataset", fake_build)
+    for data, folder in [(C.DataConfig(), "cache"), (C.DataConfig(seed=1), "seed1"),
+                         (C.DataConfig(size=3000, seed=2, backend="mjx"), "n3000-seed2-mjx"),
+                         (C.DataConfig(size=3000), "n3000")]:
+        st = PL.Stages("hopper-medium", "data", data, C.PretrainConfig(), C.FinetuneConfig(), tmp_path, progress=False)
+        PL.resolve(st, log=lambda s: None)
+        assert made[-1][0].parent.name == folder and made[-1][1:] == (data.seed, data.backend, data.size)
+    st = PL.Stages("hopper-medium", "data", C.DataConfig(seed=1), C.PretrainConfig(), C.FinetuneConfig(), tmp_path,
+                   progress=False)
+    assert PL.resolve(st, log=lambda s: None)[1].source == "generated" and len(made) == 4  # found, not remade

@@ -155,20 +155,22 @@ def format_devices(devices: list[dict], n_epochs: int) -> str:
 # ----------------------------------------------------------------------------- data
 def resolve(st: Stages, log: Log = print) -> tuple[Dataset, DatasetInfo]:
     """The task's dataset: --dataset, D4RL folder, Minari, generated cache, else generate it."""
-    from upq_jax.generate import build_dataset
+    from upq_jax.data import default_paths
+    from upq_jax.generate import build_dataset, cache_mismatch
+
+    d = st.data
 
     def generate(task, path):
-        log(f"[data] no dataset found for {task}; generating it into {path}")
-        build_dataset(task, path, size=st.data.size, backend=st.data.backend, seed=st.data.seed,
-                      progress=st.progress, log=log)
+        log(f"[data] generating {task} into {path}")
+        build_dataset(task, path, size=d.size, backend=d.backend, seed=d.seed, progress=st.progress, log=log)
 
-    cache = None
-    if st.data.size is not None:  # a reduced-size dataset never shadows the full-size cache
-        from upq_jax.data import default_paths
-
-        cache = default_paths()["cache"] / f"n{st.data.size}"
-    return resolve_dataset(st.task, dataset_path=st.data.dataset, cache_dir=cache,
-                           generate_fn=generate, log=log)
+    # a dataset generated with other settings lives in its own folder and never shadows the
+    # default one (e.g. n5000-seed1-mjx/); a file made from older behaviour policies is remade
+    parts = ([f"n{d.size}"] * (d.size is not None) + [f"seed{d.seed}"] * (d.seed != 0)
+             + [d.backend] * (d.backend != "mujoco"))
+    cache = default_paths()["cache"] / "-".join(parts) if parts else None
+    return resolve_dataset(st.task, dataset_path=d.dataset, cache_dir=cache, generate_fn=generate, log=log,
+                           cache_check=lambda path: cache_mismatch(st.task, path, d.size, d.backend, d.seed))
 
 
 def stage_data(st: Stages, log: Log = print) -> tuple[Dataset, DatasetInfo]:

@@ -80,6 +80,7 @@ def resolve_dataset(
     generate_fn: Callable[[str, Path], Any] | None = None,
     log: Callable[[str], Any] = print,
     dims: tuple[int, int] | None = None,
+    cache_check: Callable[[Path], str | None] | None = None,
 ) -> tuple[Dataset, DatasetInfo]:
     """Load the offline data of `task` (e.g. "hopper-medium-replay") as (Dataset [M], info).
 
@@ -87,7 +88,10 @@ def resolve_dataset(
     Minari's local copy in `minari_dir` (when minari is installed) -> the generated file in
     `cache_dir` -> `generate_fn(task, path)` writing that file, then loading it. Folders
     default to `default_paths()`. `dims` = expected (obs_dim, action_dim), by default the
-    env's. Unknown tasks raise parse_task's ValueError; bad or missing data a DatasetError.
+    env's. `cache_check(path)` says why an existing generated file no longer stands for the
+    task (other settings, a changed behaviour policy) or None: such a file is generated again
+    (its replacement is written whole, then renamed over it), or without `generate_fn` refused.
+    Unknown tasks raise parse_task's ValueError; bad or missing data a DatasetError.
     """
     from upq_jax.envs import parse_task
 
@@ -115,8 +119,12 @@ def resolve_dataset(
             where = " + ".join(os.fspath(minari_root / i) for i in ids)
             return _summarise(task, "minari", where, rows, metadata, log)
     cache_file = Path(cache_dir or defaults["cache"]) / name
-    if not cache_file.is_file() and generate_fn is not None:
-        log(f"dataset {task}: none found; generating {cache_file}")
+    stale = cache_check(cache_file) if cache_check is not None and cache_file.is_file() else None
+    if stale and generate_fn is None:
+        raise DatasetError(f"{cache_file} is out of date ({stale}); delete it or let it be generated again")
+    if generate_fn is not None and (stale or not cache_file.is_file()):
+        log(f"dataset {task}: {cache_file} is out of date ({stale}); generating it again" if stale
+            else f"dataset {task}: none found; generating {cache_file}")
         generate_fn(task, cache_file)
         if not cache_file.is_file():
             raise DatasetError(f"{cache_file}: generate_fn({task!r}) wrote no file")
