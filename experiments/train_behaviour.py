@@ -10,6 +10,11 @@ Policies are written with `upq_jax.policies.save_policy` into --out (default: th
 policy folder) and a log (JSON lines) of every evaluation next to them.
 
     python experiments/train_behaviour.py --env hopper --minutes 8
+
+--expert-only trains for the expert alone (a longer run; the committed medium and replay
+policies, and so the datasets made from them, stay as they are) and writes only
+<env>-expert.msgpack. During the run the best-evaluated snapshot so far is kept in
+--out/running/ (rewritten whole at each improvement), so a run cut short still leaves one.
 """
 
 from __future__ import annotations
@@ -68,7 +73,7 @@ def train(env_name: str, args) -> dict:
     actors = lambda st: jax.tree.map(lambda x: x[:, 0], st.agent.actor)  # [R, ...]
 
     snapshots = [(0, jax.tree.map(np.asarray, actors(states)))]  # (env steps per seed, actors [R])
-    log, t0, epoch = [], time.perf_counter(), 0
+    log, t0, epoch, best = [], time.perf_counter(), 0, -np.inf
     budget = args.minutes * 60.0
     per_epoch = args.env_steps * args.num_envs
     while time.perf_counter() - t0 < budget and (epoch + 1) * per_epoch <= args.max_env_steps:
@@ -85,14 +90,60 @@ def train(env_name: str, args) -> dict:
                    "snapshot": len(snapshots) - 1 if epoch % args.snapshot_every == 0 else None}
             log.append(row)
             print(json.dumps(row), flush=True)
+            if args.expert_only and row["snapshot"] is not None and max(row["return"]) > best:
+                best, i = max(row["return"]), int(np.argmax(row["return"]))
+                save_running_best(args, env_name, spec, jax.tree.map(lambda x: x[i], snapshots[-1][1]), steps, best, i)
     return {"env": env_name, "spec": spec, "log": log, "snapshots": snapshots, "ev": ev,
             "epochs": epoch, "wall_s": time.perf_counter() - t0}
+
+
+def save_running_best(args, env_name, spec, actor, steps, ret, seed) -> None:
+    from upq_jax.policies import policy_dir, save_policy
+
+    save_policy((args.out or policy_dir()) / "running", env_name, "expert", spec, actor,
+                {"env_steps": int(steps), "eval_return": float(ret), "eval_episodes": args.eval_episodes,
+                 "seed": seed, "note": "best training-time evaluation so far (not re-evaluated)"})
+
+
+def _common_meta(spec, args) -> dict:
+    return {"sac_hidden": list(spec.hidden), "seeds": args.seeds, "num_envs": args.num_envs,
+            "updates_per_epoch": args.updates, "env_steps_per_epoch": args.env_steps * args.num_envs,
+            "batch": args.batch, "device": jax.devices()[0].device_kind}
+
+
+def select_expert(res: dict, args, ev_more) -> tuple[int, int, np.ndarray]:
+    """(snapshot, seed, returns [final_episodes]) of the best of the top `expert_candidates`
+    snapshots (by their training-time evaluation), re-evaluated on more episodes."""
+    snaps = res["snapshots"]
+    by_snapshot = [row for row in res["log"] if row["snapshot"] is not None]
+    cands = sorted(((max(rw["return"]), rw["snapshot"], int(np.argmax(rw["return"]))) for rw in by_snapshot),
+                   reverse=True)[: args.expert_candidates]
+    best = None
+    for _, k, i in cands:
+        ret = np.asarray(ev_more(jax.tree.map(lambda x: x[i][None], snaps[k][1]), jax.random.key(11)))[0]
+        if best is None or ret.mean() > best[2].mean():
+            best = (k, i, ret)
+    return best
 
 
 def select_and_save(res: dict, args, out: Path) -> dict:
     from upq_jax.policies import save_policy
 
     env_name, spec, log, snaps = res["env"], res["spec"], res["log"], res["snapshots"]
+    ev_more = evaluate_fn(make_env(env_name, "mujoco", nthread=args.nthread), spec, args.final_episodes)
+    take = lambda k, i: jax.tree.map(lambda x: x[i], snaps[k][1])
+    common = _common_meta(spec, args)
+    k_exp, i_exp, ret_exp = select_expert(res, args, ev_more)
+    expert_meta = {**common, "env_steps": snaps[k_exp][0], "eval_return": float(ret_exp.mean()),
+                   "eval_return_std": float(ret_exp.std()), "seed": i_exp}
+    expert = {"expert_return": float(ret_exp.mean()), "expert_steps": snaps[k_exp][0],
+              "expert_score": float(normalized_score(env_name, ret_exp.mean())),
+              "epochs": res["epochs"], "wall_s": res["wall_s"]}
+    if args.expert_only:
+        save_policy(out, env_name, "expert", spec, take(k_exp, i_exp), expert_meta)
+        summary = {"env": env_name, **expert}
+        print(json.dumps(summary), flush=True)
+        return summary
     by_snapshot = [row for row in log if row["snapshot"] is not None]
     # medium: first (snapshot, seed) reaching the target score
     medium = None
@@ -105,38 +156,20 @@ def select_and_save(res: dict, args, out: Path) -> dict:
         row = max(by_snapshot, key=lambda rw: max(rw["score"]))
         medium = (row["snapshot"], int(np.argmax(row["score"])), row)
     k_med, seed, row_med = medium
-    take = lambda k, i: jax.tree.map(lambda x: x[i], snaps[k][1])
-    # expert: re-evaluate the top candidates on more episodes
-    cands = sorted(((max(rw["return"]), rw["snapshot"], int(np.argmax(rw["return"]))) for rw in by_snapshot),
-                   reverse=True)[: args.expert_candidates]
-    ev_more = evaluate_fn(make_env(env_name, "mujoco", nthread=args.nthread), spec, args.final_episodes)
-    best = None
-    for _, k, i in cands:
-        ret = np.asarray(ev_more(jax.tree.map(lambda x: x[None], take(k, i)), jax.random.key(11)))[0]
-        if best is None or ret.mean() > best[2].mean():
-            best = (k, i, ret)
-    k_exp, i_exp, ret_exp = best
     ret_med = np.asarray(ev_more(jax.tree.map(lambda x: x[None], take(k_med, seed)), jax.random.key(12)))[0]
     replay_ks = [k for k in range(k_med + 1)]
     if len(replay_ks) > args.replay_snapshots:
         replay_ks = sorted(set(np.linspace(0, k_med, args.replay_snapshots).round().astype(int).tolist()))
-    common = {"sac_hidden": list(spec.hidden), "seeds": args.seeds, "num_envs": args.num_envs,
-              "updates_per_epoch": args.updates, "env_steps_per_epoch": args.env_steps * args.num_envs,
-              "batch": args.batch, "device": jax.devices()[0].device_kind}
     save_policy(out, env_name, "medium", spec, take(k_med, seed),
                 {**common, "env_steps": snaps[k_med][0], "eval_return": float(ret_med.mean()),
                  "eval_return_std": float(ret_med.std()), "seed": seed})
-    save_policy(out, env_name, "expert", spec, take(k_exp, i_exp),
-                {**common, "env_steps": snaps[k_exp][0], "eval_return": float(ret_exp.mean()),
-                 "eval_return_std": float(ret_exp.std()), "seed": i_exp})
+    save_policy(out, env_name, "expert", spec, take(k_exp, i_exp), expert_meta)
     stacked = pytree.stack([take(k, seed) for k in replay_ks])
     save_policy(out, env_name, "replay", spec, stacked,
                 {**common, "snapshot_steps": [snaps[k][0] for k in replay_ks], "final_steps": snaps[k_med][0],
                  "seed": seed})
     summary = {"env": env_name, "medium_return": float(ret_med.mean()), "medium_steps": snaps[k_med][0],
-               "expert_return": float(ret_exp.mean()), "expert_steps": snaps[k_exp][0],
-               "replay_snapshots": len(replay_ks), "epochs": res["epochs"], "wall_s": res["wall_s"],
-               "expert_score": float(normalized_score(env_name, ret_exp.mean())),
+               "replay_snapshots": len(replay_ks), **expert,
                "medium_score": float(normalized_score(env_name, ret_med.mean()))}
     print(json.dumps(summary), flush=True)
     return summary
@@ -164,6 +197,8 @@ def main():
     p.add_argument("--medium-score", type=float, default=100.0 / 3.0)
     p.add_argument("--replay-snapshots", type=int, default=25)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--expert-only", action="store_true",
+                   help="select and write the expert alone (medium and replay policies untouched)")
     p.add_argument("--out", type=Path, default=None, help="policy folder (default: the package's)")
     p.add_argument("--log", type=Path, default=None, help="JSON-lines log of every evaluation")
     args = p.parse_args()
