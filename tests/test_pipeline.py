@@ -5,6 +5,7 @@ import re
 import shutil
 import sys
 
+import jax
 import mujoco
 import numpy as np
 import pytest
@@ -160,14 +161,23 @@ def test_finetune_eval_on_host_gives_the_rows_of_eval_during_collection(tmp_path
 
 def test_finetune_run_alone_equals_its_row_in_the_sweep(tmp_path, hopper_file, capsys):
     """`--finetune.betas 0.01 0` and `--finetune.betas 0` from the same pretrained ensemble:
-    the beta = 0 run's metrics and evaluation returns are the same in both folders."""
+    the beta = 0 run's metrics and evaluation returns are the same in both folders. The
+    ensemble without its target critics (`drop_target_critics`) fine-tunes to the same rows."""
     base = ["finetune", "--task", "hopper-medium", "--preset", "test", "--data.dataset", str(hopper_file),
             "--no-progress"]
     assert run(base + ["--out", str(tmp_path / "sweep"), "--finetune.betas", "0.01", "0"])[0] == 0
     ens = tmp_path / "sweep" / "pretrain" / "ensemble.msgpack"
-    assert run(base + ["--out", str(tmp_path / "alone"), "--finetune.betas", "0", "--ensemble", str(ens)])[0] == 0
+    slim = P.drop_target_critics(ens, tmp_path / "slim.msgpack")
+    assert slim.stat().st_size < 0.7 * ens.stat().st_size
+    _, sp, _ = P.load_ensemble(slim)
+    for a, b in zip(jax.tree.leaves(sp["target_critic"]), jax.tree.leaves(sp["critic"]), strict=True):
+        np.testing.assert_array_equal(a, b)
+    for name, path in (("alone", ens), ("slim", slim)):
+        assert run(base + ["--out", str(tmp_path / name), "--finetune.betas", "0", "--ensemble", str(path)])[0] == 0
     rows = {k: [json.loads(x) for x in (tmp_path / k / "finetune" / "metrics.jsonl").read_text().splitlines()]
-            for k in ("sweep", "alone")}
+            for k in ("sweep", "alone", "slim")}
+    strip = lambda rs: [{k: v for k, v in r.items() if k != "wall_s"} for r in rs]  # noqa: E731
+    assert strip(rows["slim"]) == strip(rows["alone"])
     assert [r["epoch"] for r in rows["sweep"]] == [r["epoch"] for r in rows["alone"]]
     assert all("return" in r for r in rows["alone"]) and all("critic_loss" in r for r in rows["alone"][1:])
     for s, a in zip(rows["sweep"], rows["alone"], strict=True):

@@ -91,10 +91,23 @@ def save_ensemble(path: str | Path, states: cql.CQLState, meta: dict) -> Path:
 
 
 def load_ensemble(path: str | Path) -> tuple[AgentSpec, dict, dict]:
-    """(spec, stacked params {actor, critic, target_critic, log_alpha}, metadata)."""
+    """(spec, stacked params {actor, critic, target_critic, log_alpha}, metadata). A file
+    written by `drop_target_critics` gives copies of its critics as the target critics."""
     params, meta = load_params(path)
-    missing = {"actor", "critic", "target_critic", "log_alpha"} - set(params)
+    missing = {"actor", "critic", "log_alpha"} - set(params)
     if missing:
         raise ValueError(f"{path}: not a pretrained ensemble (missing {sorted(missing)})")
+    if "target_critic" not in params:
+        params["target_critic"] = jax.tree.map(lambda x: x.copy(), params["critic"])
     spec = AgentSpec(int(meta["obs_dim"]), int(meta["action_dim"]), tuple(meta["hidden"]))
     return spec, jax.tree.map(jnp.asarray, params), meta
+
+
+def drop_target_critics(path: str | Path, out: str | Path | None = None) -> Path:
+    """Rewrite an ensemble file (in place, atomically, or to `out`) without its target critics,
+    40% of it: fine-tuning starts its target critics as copies of the critics (Off2OnRL), so
+    such a file fine-tunes exactly as the full one does."""
+    params, meta = load_params(path)
+    params.pop("target_critic", None)
+    meta = {**meta, "target_critic": "left out (fine-tuning starts from copies of the critics)"}
+    return save_params(out or path, params, meta)

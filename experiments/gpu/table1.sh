@@ -34,7 +34,7 @@ mkdir -p "$out" "$runs"
 for f in "$carry"/runs.tgz "$carry"/ckpt-*.tgz; do
   [ -e "$f" ] && tar -C "$runs" --skip-old-files -xzf "$f" && echo "[table1] unpacked $f"
 done
-# A finished pretraining stage may travel without its ensemble (5.6 MB) when the checkout holds
+# A finished pretraining stage may travel without its ensemble (3.5-5.8 MB) when the checkout holds
 # it as a record (experiments/results/<lease>/<task>/ensemble.msgpack): it goes back where the
 # run looks for it, its mtime set to done.json's, so the fine-tuning stage's fingerprint (which
 # includes the file's size and mtime) is the same in every lease that restores it.
