@@ -326,6 +326,8 @@ def test_cache_mismatch_names_what_changed(medium, policies, tmp_path):
     # a file this generator did not make is not judged
     foreign = write_d4rl(tmp_path / d4rl_filename("hopper", "medium"), rows, {"generator": "someone"})
     assert cache_mismatch("hopper-medium", foreign, policy_dir=policies) is None
+    # nor one whose policies are not there to compare with
+    assert cache_mismatch("hopper-medium", path, size=2500, num_envs=3, policy_dir=tmp_path / "none") is None
 
 
 def test_describe_and_bench(medium, policies):

@@ -364,20 +364,26 @@ def cache_mismatch(
 ) -> str | None:
     """Why the generated file `path` no longer is what `build_dataset(task, ...)` with these
     settings would write from the current behaviour policies, e.g. "seed 0, expected 1" (None
-    when it is, or when this generator did not make the file: it is then left to the caller)."""
+    when it is, when this generator did not make the file, or when the policies to compare with
+    are missing: the file is then left to the caller)."""
     from upq_jax.envs import parse_task
+    from upq_jax.policies import PolicyNotFoundError
 
     env_name, kind = parse_task(task)
     have = _read_metadata(Path(path))
     if have.get("generator") != GENERATOR:
         return None
-    if kind == "medium-expert":
-        half = size or D4RL_SIZES["medium"]
-        m, x = (_expected_meta(env_name, k, half, backend, seed, num_envs, policy_dir) for k in ("medium", "expert"))
-        want = {"env_name": env_name, "kind": kind, "size": 2 * int(half), "seed": int(seed), "backend": backend,
-                "policy_sha256": f"medium:{m['policy_sha256']};expert:{x['policy_sha256']}"}
-    else:
-        want = _expected_meta(env_name, kind, size, backend, seed, num_envs, policy_dir)
+    try:
+        if kind == "medium-expert":
+            half = size or D4RL_SIZES["medium"]
+            m, x = (_expected_meta(env_name, k, half, backend, seed, num_envs, policy_dir)
+                    for k in ("medium", "expert"))
+            want = {"env_name": env_name, "kind": kind, "size": 2 * int(half), "seed": int(seed),
+                    "backend": backend, "policy_sha256": f"medium:{m['policy_sha256']};expert:{x['policy_sha256']}"}
+        else:
+            want = _expected_meta(env_name, kind, size, backend, seed, num_envs, policy_dir)
+    except PolicyNotFoundError:
+        return None
     diff = [f"{k} {have.get(k)!r}, expected {v!r}" for k, v in want.items() if have.get(k) != v]
     return "; ".join(diff) or None
 
