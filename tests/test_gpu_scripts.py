@@ -1,5 +1,6 @@
-"""experiments/gpu/table1.sh's carry handling: a finished pretraining stage that travelled
-without its ensemble gets it back from the checkout's record, with done.json's mtime."""
+"""The device-side shell scripts: table1.sh's carry handling (a finished pretraining stage that
+travelled without its ensemble gets it back from the checkout's record, with done.json's
+mtime) and detach.sh (a job that outlives the call that started it)."""
 
 import os
 import shutil
@@ -9,8 +10,8 @@ import tarfile
 import pytest
 from scripts import ROOT
 
-pytestmark = pytest.mark.skipif(not all(shutil.which(t) for t in ("bash", "flock", "timeout", "tar")),
-                                reason="table1.sh needs bash, flock, timeout and tar")
+pytestmark = pytest.mark.skipif(not all(shutil.which(t) for t in ("bash", "flock", "timeout", "tar", "setsid")),
+                                reason="the scripts need bash, flock, timeout, tar and setsid")
 
 
 def _run_table1(tmp_path, tasks, records: dict[str, bytes]):
@@ -56,3 +57,23 @@ def test_a_finished_stage_without_any_record_is_reported(tmp_path):
     runs, err = _run_table1(tmp_path, ["hopper-medium"], {"walker2d-medium": b"OTHER"})
     assert not (runs / "hopper-medium" / "paper" / "pretrain" / "ensemble.msgpack").exists()
     assert "hopper-medium: pretraining is done but its ensemble.msgpack is missing" in err
+
+
+def _detach(tmp_path, *args, timeout=60):
+    return subprocess.run(["bash", str(ROOT / "experiments" / "gpu" / "detach.sh"), *args], capture_output=True,
+                          text=True, timeout=timeout, env={**os.environ, "UPQ_JAX_DETACH_DIR": str(tmp_path)})
+
+
+def test_detached_job_outlives_its_starter_and_reports_its_status(tmp_path):
+    flag = tmp_path / "flag"
+    job = f"echo working; while [ ! -e {flag} ]; do sleep 0.1; done; exit 7"
+    start = _detach(tmp_path, "start", "job", "bash", "-c", job)
+    assert start.returncode == 0 and "job started" in start.stdout  # the starter has returned
+    assert _detach(tmp_path, "start", "job", "true").returncode == 2  # one job of a name at a time
+    running = _detach(tmp_path, "wait", "job", "1")
+    assert running.returncode == 3 and "working" in running.stdout and "still running" in running.stdout
+    flag.touch()
+    done = _detach(tmp_path, "wait", "job", "30")
+    assert done.returncode == 0 and "ended with status 7" in done.stdout
+    assert (tmp_path / "job" / "status").read_text().strip() == "7"
+    assert _detach(tmp_path, "wait", "nothing", "1").returncode == 2
