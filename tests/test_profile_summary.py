@@ -28,3 +28,33 @@ def test_summary_sums_device_kernels_per_name_and_takes_the_busiest_stream(tmp_p
     assert abs(s["busy_s"] - 600e-6) < 1e-12  # stream 7: 300 + 200 + 100 us
     assert [(t["name"], t["count"]) for t in s["top"]] == [("gemm", 2), ("fusion", 1), ("memcpy", 1)]
     assert abs(s["top"][0]["total_s"] - 500e-6) < 1e-9
+
+
+HLO = """HloModule jit_epoch
+
+%fused_computation.3 (param_0: f32[8,256], param_1: f32[8,256]) -> (f32[8,256], f32[8,256]) {
+  %param_0 = f32[8,256]{1,0} parameter(0)
+  %param_1 = f32[8,256]{1,0} parameter(1)
+  %add.1 = f32[8,256]{1,0} add(%param_0, %param_1)
+  %subtract.2 = f32[8,256]{1,0} subtract(%param_0, %param_1)
+  %multiply.3 = f32[8,256]{1,0} multiply(%add.1, %subtract.2)
+  ROOT %tuple.4 = (f32[8,256]{1,0}, f32[8,256]{1,0}) tuple(%multiply.3, %add.1)
+}
+
+ENTRY %main.9 (p0: f32[8,256], p1: f32[8,256]) -> (f32[8,256], f32[8,256]) {
+  %p0 = f32[8,256]{1,0} parameter(0)
+  %p1 = f32[8,256]{1,0} parameter(1)
+""" + ("  ROOT %loop_add_subtract_fusion.2 = (f32[8,256]{1,0}, f32[8,256]{1,0}) fusion(%p0, %p1), kind=kLoop, "
+       'calls=%fused_computation.3, metadata={op_name="jit(epoch)/adam/sub"}\n}\n')
+
+
+def test_hlo_names_each_kernel_with_its_shape_fused_ops_and_origin():
+    kernels = profile_gpu.hlo_kernels(HLO)
+    k = kernels["loop_add_subtract_fusion_2"]  # the trace's spelling of the HLO name
+    assert k["op"] == "fusion" and k["shape"].startswith("(f32[8,256]")
+    assert k["fused_ops"] == {"add": 1, "subtract": 1, "multiply": 1, "tuple": 1}
+    assert k["op_name"] == "jit(epoch)/adam/sub"
+    record = {"processes": {"/device:GPU:0": {"top": [{"name": "loop_add_subtract_fusion_2"}, {"name": "other"}]}}}
+    profile_gpu.annotate(record, HLO)
+    top = record["processes"]["/device:GPU:0"]["top"]
+    assert top[0]["hlo"] == k and "hlo" not in top[1]

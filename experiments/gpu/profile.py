@@ -9,7 +9,8 @@ One JSON record per program: wall seconds of the traced calls, the device's busy
 of kernel durations on its busiest stream) and the top kernels by total time, with counts.
 The traces themselves (tens of MB) stay on the machine unless --keep-traces names a folder.
 --hlo writes each program's optimised HLO (<program>.hlo.txt.gz), where the kernels' names
-(`gemm_fusion_dot_65`, `loop_add_subtract_fusion`, ...) are defined: what each one computes.
+(`gemm_fusion_dot_65`, `loop_add_subtract_fusion`, ...) are defined, and annotates each top
+kernel with what the HLO says of it: output shape, the ops it fuses, the JAX op it came from.
 On a CPU-only machine the same runs with host events instead of kernels (a smoke test).
 """
 
@@ -19,6 +20,7 @@ import argparse
 import collections
 import gzip
 import json
+import re
 import shutil
 import tempfile
 import time
@@ -59,16 +61,61 @@ def summarize_trace(path: Path, top: int = 30) -> dict:
     }
 
 
+_INSTR = re.compile(r"^\s*(?:ROOT\s+)?%?(?P<name>[\w.\-]+)\s*=\s*(?P<type>\(.*?\)|\S+)\s+"
+                    r"(?P<op>[\w\-]+)\((?P<rest>.*)$")
+_COMP = re.compile(r"^(?:ENTRY\s+)?%?(?P<comp>[\w.\-]+)\s*\(.*\)\s*->\s*.*\{\s*$")
+
+
+def hlo_kernels(text: str) -> dict[str, dict]:
+    """Fusions and custom calls of an optimised HLO module, by the name a profiler trace gives
+    their kernels ('.' -> '_'): {name: {shape, op, fused_ops {opcode: count}, op_name}}."""
+    comps: dict[str, collections.Counter] = {}
+    found, current = {}, None
+    for line in text.splitlines():
+        m = _COMP.match(line)
+        if m:
+            current = comps.setdefault(m["comp"], collections.Counter())
+            continue
+        if line.startswith("}"):
+            current = None
+            continue
+        m = _INSTR.match(line)
+        if not m:
+            continue
+        if current is not None and m["op"] != "parameter":
+            current[m["op"]] += 1
+        if m["op"] in ("fusion", "custom-call"):
+            calls = re.search(r"calls=%?([\w.\-]+)", m["rest"])
+            op_name = re.search(r'op_name="([^"]*)"', m["rest"])
+            found[m["name"].replace(".", "_")] = {"shape": m["type"], "op": m["op"],
+                                                 "calls": calls[1] if calls else None,
+                                                 "op_name": op_name[1] if op_name else None}
+    for k in found.values():
+        k["fused_ops"] = dict(comps.get(k.pop("calls"), collections.Counter()).most_common(8))
+    return found
+
+
+def annotate(record: dict, text: str) -> None:
+    """Add each top kernel's `hlo_kernels` entry (where the HLO names it) to a profile record."""
+    kernels = hlo_kernels(text)
+    for proc in record["processes"].values():
+        for t in proc["top"]:
+            if t["name"] in kernels:
+                t["hlo"] = kernels[t["name"]]
+
+
 def profile(name: str, jitted, args: tuple, calls: int, keep: Path | None, hlo: Path | None = None) -> dict:
     """Trace `calls` calls of the compiled-and-warmed ``jitted(*args)`` and summarise the trace;
     with `hlo`, also write the optimised HLO of that program there."""
     fn = lambda: jitted(*args)  # noqa: E731
     jax.block_until_ready(fn())
     jax.block_until_ready(fn())
+    text = None
     if hlo is not None:
         hlo.mkdir(parents=True, exist_ok=True)
+        text = jitted.lower(*args).compile().as_text()
         with gzip.open(hlo / f"{name}.hlo.txt.gz", "wt") as f:
-            f.write(jitted.lower(*args).compile().as_text())
+            f.write(text)
     tmp = Path(tempfile.mkdtemp(prefix=f"trace_{name}_"))
     t0 = time.perf_counter()
     with jax.profiler.trace(str(tmp), create_perfetto_trace=True):
@@ -77,6 +124,8 @@ def profile(name: str, jitted, args: tuple, calls: int, keep: Path | None, hlo: 
     wall = time.perf_counter() - t0
     (path,) = tmp.rglob("perfetto_trace.json.gz")
     rec = {"program": name, "calls": calls, "wall_s": wall, "processes": summarize_trace(path)}
+    if text is not None:
+        annotate(rec, text)
     if keep is not None:
         keep.mkdir(parents=True, exist_ok=True)
         shutil.copy(path, keep / f"{name}.perfetto_trace.json.gz")
