@@ -367,7 +367,7 @@ def test_generated_datasets_of_other_settings_get_their_own_folders(tmp_path, mo
 
     from upq_jax import config as C
     from upq_jax import generate
-    from upq_jax import pipeline as PL
+    from upq_jax import pipeline as P_
 
     monkeypatch.setenv("UPQ_JAX_DATA_DIR", str(tmp_path / "cache"))
     monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path / "no-d4rl"))
@@ -382,9 +382,9 @@ def test_generated_datasets_of_other_settings_get_their_own_folders(tmp_path, mo
     for data, folder in [(C.DataConfig(), "cache"), (C.DataConfig(seed=1), "seed1"),
                          (C.DataConfig(size=3000, seed=2, backend="mjx"), "n3000-seed2-mjx"),
                          (C.DataConfig(size=3000), "n3000")]:
-        st = PL.Stages("hopper-medium", "data", data, C.PretrainConfig(), C.FinetuneConfig(), tmp_path, progress=False)
-        PL.resolve(st, log=lambda s: None)
+        st = P_.Stages("hopper-medium", "data", data, C.PretrainConfig(), C.FinetuneConfig(), tmp_path, progress=False)
+        P_.resolve(st, log=lambda s: None)
         assert made[-1][0].parent.name == folder and made[-1][1:] == (data.seed, data.backend, data.size)
-    st = PL.Stages("hopper-medium", "data", C.DataConfig(seed=1), C.PretrainConfig(), C.FinetuneConfig(), tmp_path,
+    st = P_.Stages("hopper-medium", "data", C.DataConfig(seed=1), C.PretrainConfig(), C.FinetuneConfig(), tmp_path,
                    progress=False)
-    assert PL.resolve(st, log=lambda s: None)[1].source == "generated" and len(made) == 4  # found, not remade
+    assert P_.resolve(st, log=lambda s: None)[1].source == "generated" and len(made) == 4  # found, not remade

@@ -353,6 +353,11 @@ def _expected_meta(env_name, kind, size, backend, seed, num_envs, policy_dir) ->
     }
 
 
+def _medium_expert_sha(medium: dict, expert: dict) -> str:
+    """A medium-expert file's policy_sha256, from its parts' metadata (or expected metadata)."""
+    return f"medium:{medium['policy_sha256']};expert:{expert['policy_sha256']}"
+
+
 def cache_mismatch(
     task: str,
     path: str | os.PathLike,
@@ -379,7 +384,7 @@ def cache_mismatch(
             m, x = (_expected_meta(env_name, k, half, backend, seed, num_envs, policy_dir)
                     for k in ("medium", "expert"))
             want = {"env_name": env_name, "kind": kind, "size": 2 * int(half), "seed": int(seed),
-                    "backend": backend, "policy_sha256": f"medium:{m['policy_sha256']};expert:{x['policy_sha256']}"}
+                    "backend": backend, "policy_sha256": _medium_expert_sha(m, x)}
         else:
             want = _expected_meta(env_name, kind, size, backend, seed, num_envs, policy_dir)
     except PolicyNotFoundError:
@@ -441,7 +446,7 @@ def _medium_expert(env_name, path: Path, size, backend, seed, num_envs, policy_d
         "num_envs": int(m["num_envs"]),
         "policy_level": "medium+expert",
         "policy_file": f"{m['policy_file']}+{x['policy_file']}",
-        "policy_sha256": f"medium:{m['policy_sha256']};expert:{x['policy_sha256']}",
+        "policy_sha256": _medium_expert_sha(m, x),
         "policy_sampling": "stochastic",
         "algorithm": "SAC",
         "_timing": timing,
