@@ -112,6 +112,24 @@ def test_critic_with_copied_input_is_the_same_function():
     np.testing.assert_allclose(q, ref, rtol=1e-5, atol=1e-6)
 
 
+def test_bias_in_matmul_dense_is_nn_dense():
+    """Same parameter tree and init as nn.Dense, same output, same gradients (to float32 rounding)."""
+    import flax.linen as nn
+
+    from upq_jax.networks import BiasInMatmulDense
+
+    x = jax.random.normal(jax.random.key(4), (6, 9, 5))
+    ref, new = nn.Dense(8), BiasInMatmulDense(8, kernel_init=nn.initializers.lecun_normal())
+    p_ref, p_new = ref.init(jax.random.key(5), x), new.init(jax.random.key(5), x)
+    assert jax.tree.structure(p_ref) == jax.tree.structure(p_new)
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(p_ref), jax.tree.leaves(p_new), strict=True))
+    p = jax.tree.map(lambda a: a + 0.1, p_ref)  # a non-zero bias
+    np.testing.assert_allclose(new.apply(p, x), ref.apply(p, x), rtol=1e-6, atol=1e-6)
+    loss = lambda m: lambda q: jnp.sum(jnp.sin(m.apply(q, x)))  # noqa: E731
+    for a, b in zip(jax.tree.leaves(jax.grad(loss(new))(p)), jax.tree.leaves(jax.grad(loss(ref))(p)), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5)
+
+
 def test_members_are_initialised_independently():
     spec = AgentSpec(5, 3, (16,))
     critic = E.init_members(spec.init_critic, jax.random.key(0), 3)

@@ -27,19 +27,44 @@ def _uniform(scale: float):
     return init
 
 
+class BiasInMatmulDense(nn.Module):
+    """`nn.Dense` (same parameters, names and init) computed as ``[x, 1] @ [kernel; bias]``.
+
+    The bias rides in the matmul as one more input row, so no separate pass over the
+    ``[..., features]`` output adds it, and its gradient comes out of the weight-gradient
+    matmul instead of a reduction over the rows. Worth it only for a narrow input with many
+    rows (the critic's first layer on CQL's conservative rows); the function is nn.Dense's.
+    """
+
+    features: int
+    kernel_init: nn.initializers.Initializer = _hidden_init
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param("kernel", self.kernel_init, (x.shape[-1], self.features))
+        bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        ones = jnp.ones(x.shape[:-1] + (1,), x.dtype)
+        return jnp.concatenate([x, ones], axis=-1) @ jnp.concatenate([kernel, bias[None]], axis=0)
+
+
 class MLP(nn.Module):
-    """relu MLP: ``x [..., D] -> [..., out_dim]``; the output layer starts near zero."""
+    """relu MLP: ``x [..., D] -> [..., out_dim]``; the output layer starts near zero.
+
+    `bias_in_matmul` computes the first layer with `BiasInMatmulDense` (same parameters).
+    """
 
     hidden: Sequence[int]
     out_dim: int
     out_init_scale: float = 3e-3
+    bias_in_matmul: bool = False
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
-        for width in self.hidden:
-            x = nn.relu(nn.Dense(width, kernel_init=_hidden_init)(x))
+        for i, width in enumerate(self.hidden):
+            dense = BiasInMatmulDense if (i == 0 and self.bias_in_matmul) else nn.Dense
+            x = nn.relu(dense(width, kernel_init=_hidden_init, name=f"Dense_{i}")(x))
         init = _uniform(self.out_init_scale)
-        return nn.Dense(self.out_dim, kernel_init=init, bias_init=init)(x)
+        return nn.Dense(self.out_dim, kernel_init=init, bias_init=init, name=f"Dense_{len(self.hidden)}")(x)
 
 
 class Actor(nn.Module):
@@ -66,8 +91,9 @@ class TwinCritic(nn.Module):
     matmul and then transposes its [..., 2, H] output to [2, ..., H] (and back in the backward
     pass): cheap and faster for a batch of 256 rows, but for CQL's (1 + 3K) B rows the copy
     made an update 1.31 x faster on a 2-core CPU (`experiments/results/cpu/cql_layout.jsonl`),
-    while the UPQ update of 16 runs (batch 256) was 5-14% slower with it. The parameters are
-    the same either way.
+    while the UPQ update of 16 runs (batch 256) was 5-14% slower with it. With the copy, the
+    first layer also carries its bias in the matmul (`BiasInMatmulDense`). The parameters
+    are the same either way.
     """
 
     hidden: Sequence[int] = (256, 256)
@@ -82,7 +108,7 @@ class TwinCritic(nn.Module):
             in_axes=0 if self.copy_input else None,
             out_axes=0,
             axis_size=2,
-        )(self.hidden, 1)
+        )(self.hidden, 1, bias_in_matmul=self.copy_input)
         x = jnp.concatenate([obs, action], axis=-1)
         return heads(jnp.broadcast_to(x, (2,) + x.shape) if self.copy_input else x)[..., 0]
 
