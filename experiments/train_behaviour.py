@@ -111,11 +111,9 @@ def _common_meta(spec, args) -> dict:
             "batch": args.batch, "device": jax.devices()[0].device_kind}
 
 
-def select_expert(res: dict, args, ev_more) -> tuple[int, int, np.ndarray]:
+def select_expert(snaps: list, by_snapshot: list[dict], args, ev_more) -> tuple[int, int, np.ndarray]:
     """(snapshot, seed, returns [final_episodes]) of the best of the top `expert_candidates`
-    snapshots (by their training-time evaluation), re-evaluated on more episodes."""
-    snaps = res["snapshots"]
-    by_snapshot = [row for row in res["log"] if row["snapshot"] is not None]
+    snapshots (by their training-time evaluation rows `by_snapshot`), re-evaluated on more episodes."""
     cands = sorted(((max(rw["return"]), rw["snapshot"], int(np.argmax(rw["return"]))) for rw in by_snapshot),
                    reverse=True)[: args.expert_candidates]
     best = None
@@ -133,7 +131,8 @@ def select_and_save(res: dict, args, out: Path) -> dict:
     ev_more = evaluate_fn(make_env(env_name, "mujoco", nthread=args.nthread), spec, args.final_episodes)
     take = lambda k, i: jax.tree.map(lambda x: x[i], snaps[k][1])
     common = _common_meta(spec, args)
-    k_exp, i_exp, ret_exp = select_expert(res, args, ev_more)
+    by_snapshot = [row for row in log if row["snapshot"] is not None]
+    k_exp, i_exp, ret_exp = select_expert(snaps, by_snapshot, args, ev_more)
     expert_meta = {**common, "env_steps": snaps[k_exp][0], "eval_return": float(ret_exp.mean()),
                    "eval_return_std": float(ret_exp.std()), "seed": i_exp}
     expert = {"expert_return": float(ret_exp.mean()), "expert_steps": snaps[k_exp][0],
@@ -144,7 +143,6 @@ def select_and_save(res: dict, args, out: Path) -> dict:
         summary = {"env": env_name, **expert}
         print(json.dumps(summary), flush=True)
         return summary
-    by_snapshot = [row for row in log if row["snapshot"] is not None]
     # medium: first (snapshot, seed) reaching the target score
     medium = None
     for row in by_snapshot:
