@@ -112,10 +112,18 @@ def test_mujoco_backend_is_bit_exact(name, nthread):
             np.testing.assert_array_equal(fv[e], ref["final_qvel"][e])
 
 
+def mjx_env(name, impl):
+    """The mjx backend with MJX's `impl` ("warp" is skipped where warp-lang is not installed)."""
+    if impl == "warp":
+        pytest.importorskip("warp", reason="MJX impl 'warp' needs warp-lang (pip install -e .[warp])")
+    return make_env(name, "mjx", impl=impl)
+
+
+@pytest.mark.parametrize("impl", ["jax", "warp"])
 @pytest.mark.parametrize("name", ["hopper", "walker2d"])
-def test_mjx_rollout_parity(name):
+def test_mjx_rollout_parity(name, impl):
     ref = gym_reference(name)
-    env = make_env(name, "mjx")
+    env = mjx_env(name, impl)
     state = env.reset_to(ref["qpos0"], ref["qvel0"], jax.random.key(0))
     _, tr = rollout(env, state, ref["actions"])
     for e in range(EPISODES):
@@ -126,13 +134,14 @@ def test_mjx_rollout_parity(name):
         assert first_termination(tr.terminated[e, :n]) == (n if ref["terminated"][e] else None)
 
 
-def test_mjx_halfcheetah_short_horizon_parity():
+@pytest.mark.parametrize("impl", ["jax", "warp"])
+def test_mjx_halfcheetah_short_horizon_parity(impl):
     """HalfCheetah under random actions is chaotic (C MuJoCo itself, started 1e-8 away, leaves
     its own trajectory by O(1) within 50 steps), so float32 MJX is checked from every state of
     the gymnasium episodes over a few steps instead of along one 200-step rollout."""
     name, k = "halfcheetah", 3
     ref = gym_reference(name)
-    env = make_env(name, "mjx")
+    env = mjx_env(name, impl)
     starts = [(e, t) for e in range(EPISODES) for t in range(ref["length"][e] - k + 1)]
     ei, ti = np.array(starts).T
     state = env.reset_to(ref["qpos"][ei, ti], ref["qvel"][ei, ti], jax.random.key(0))
@@ -349,6 +358,11 @@ def test_bench_envs_smoke():
     assert [(r["backend"], r["batch"]) for r in rows] == [("mujoco", 1), ("mujoco", 4), ("gymnasium", 1)]
     assert all(r["ms_per_step"] > 0 and r["env_steps_per_s"] > 0 for r in rows)
     assert rows[0]["compile_s"] > 0 and rows[-1]["compile_s"] is None
+
+
+def test_mjx_impl_errors():
+    with pytest.raises(ValueError, match="unknown MJX impl 'cuda'; valid: jax, warp"):
+        make_env("hopper", "mjx", impl="cuda")
 
 
 def test_mjx_dtype_errors():

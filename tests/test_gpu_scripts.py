@@ -1,6 +1,7 @@
 """The device-side shell scripts: table1.sh's carry handling (a finished pretraining stage that
 travelled without its ensemble gets it back from the checkout's record, with done.json's
-mtime) and detach.sh (a job that outlives the call that started it)."""
+mtime), detach.sh (a job that outlives the call that started it) and warp_install.sh (pieces
+joined only when all came)."""
 
 import os
 import shutil
@@ -77,3 +78,27 @@ def test_detached_job_outlives_its_starter_and_reports_its_status(tmp_path):
     assert done.returncode == 0 and "ended with status 7" in done.stdout
     assert (tmp_path / "job" / "status").read_text().strip() == "7"
     assert _detach(tmp_path, "wait", "nothing", "1").returncode == 2
+
+
+def test_warp_pieces_are_joined_only_when_all_came(tmp_path):
+    """warp_install.sh refuses a partial set of pieces, then joins the set and unpacks it."""
+    if not shutil.which("xz"):
+        pytest.skip("needs xz")
+    pkg = tmp_path / "src" / "warp"
+    pkg.mkdir(parents=True)
+    (pkg / "__init__.py").write_text("__version__ = '0.0-test'\n")
+    parts = tmp_path / "parts"
+    parts.mkdir()
+    subprocess.run(f"tar -C {tmp_path / 'src'} -cf - warp | xz | split -b 60 -d -a 2 - "
+                   f"{parts}/warp-gpu.tar.xz.part-", shell=True, check=True)
+    pieces = sorted(parts.iterdir())
+    assert len(pieces) >= 2
+    env = {**os.environ, "UPQ_JAX_WARP_PARTS": str(parts), "UPQ_JAX_SITE": str(tmp_path / "site"),
+           "PYTHONPATH": str(tmp_path / "site")}
+    run = lambda n: subprocess.run(["bash", str(ROOT / "experiments" / "gpu" / "warp_install.sh"), str(n)],  # noqa: E731
+                                   capture_output=True, text=True, env=env)
+    proc = run(len(pieces) + 1)
+    assert proc.returncode == 2 and f"{len(pieces)} of {len(pieces) + 1} pieces" in proc.stderr
+    proc = run(len(pieces))
+    assert proc.returncode == 0, proc.stderr
+    assert "warp 0.0-test" in proc.stdout

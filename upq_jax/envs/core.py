@@ -157,7 +157,8 @@ def _make(env_name: str, backend: str, max_episode_steps: int, options: tuple) -
 
 def make_env(name: str, backend: str = "mjx", *, max_episode_steps: int = 1000, **options) -> Env:
     """name: env or task name (see `parse_task`); backend 'mjx' (options: iterations,
-    ls_iterations) or 'mujoco' (options: nthread). Equal arguments give the same Env object."""
+    ls_iterations, dtype, impl 'jax' or 'warp') or 'mujoco' (options: nthread). Equal arguments
+    give the same Env object."""
     env_name, _ = parse_task(name)
     if backend not in BACKENDS:
         raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")

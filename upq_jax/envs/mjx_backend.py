@@ -48,36 +48,66 @@ def _chunked_vmap(f, chunk: int, *xs):
     return jax.tree.map(lambda y: y.reshape((n * chunk,) + y.shape[2:])[:b], ys)
 
 
+# MJX's "warp" implementation (MuJoCo Warp kernels behind JAX FFI calls; needs warp-lang) pools
+# contacts over all worlds of a batch: room for this many per env (hopper, walker2d and
+# halfcheetah have 4-8 capsules on a plane, at most 2 contacts each) and constraint rows per env.
+WARP_CONTACTS_PER_ENV = 32
+WARP_CONSTRAINTS_PER_ENV = 160
+
+
 class MjxBackend:
-    """MJX stepping; `iterations` / `ls_iterations` override the solver (None: SOLVER_DEFAULTS);
-    `dtype` float64 needs JAX's x64 mode (JAX_ENABLE_X64=1)."""
+    """MJX stepping; `iterations` / `ls_iterations` override the solver (None: SOLVER_DEFAULTS
+    for impl "jax"; the XML's solver for impl "warp", whose Newton solver stops each env at the
+    XML's tolerance); `dtype` float64 needs JAX's x64 mode (JAX_ENABLE_X64=1) and impl "jax"."""
 
     name = "mjx"
 
     def __init__(self, env_name: str, iterations: int | None = None, ls_iterations: int | None = None,
-                 dtype=jnp.float32):
+                 dtype=jnp.float32, impl: str = "jax"):
         self.dtype = jnp.dtype(dtype)
-        if self.dtype not in (jnp.float32, jnp.float64):
-            raise ValueError(f"MJX dtype must be float32 or float64, got {self.dtype}")
+        if impl not in ("jax", "warp"):
+            raise ValueError(f"unknown MJX impl {impl!r}; valid: jax, warp")
+        if impl == "warp":
+            from mujoco.mjx import warp as mjx_warp
+
+            if not mjx_warp.WARP_INSTALLED:
+                raise ImportError("MJX impl 'warp' needs the warp-lang package (mujoco-mjx 3.17 pins "
+                                  "warp-lang==1.18.0); impl 'jax' does not")
+        if self.dtype not in (jnp.float32, jnp.float64) or (impl == "warp" and self.dtype != jnp.float32):
+            raise ValueError(f"MJX dtype must be float32 or float64 (impl 'warp': float32), got {self.dtype}")
         if self.dtype == jnp.float64 and not jax.config.jax_enable_x64:
             raise ValueError("float64 MJX needs JAX's x64 mode: set JAX_ENABLE_X64=1 before JAX starts")
-        self.spec = SPECS[env_name]
+        self.spec, self.impl = SPECS[env_name], impl
         m = copy.copy(load_model(env_name))
-        it, ls = SOLVER_DEFAULTS[env_name]
+        it, ls = SOLVER_DEFAULTS[env_name] if impl == "jax" else (m.opt.iterations, m.opt.ls_iterations)
         m.opt.iterations = it if iterations is None else iterations
         m.opt.ls_iterations = ls if ls_iterations is None else ls_iterations
         self.iterations, self.ls_iterations = int(m.opt.iterations), int(m.opt.ls_iterations)
         self.nq, self.nv, self.nu = m.nq, m.nv, m.nu
         self.dt = m.opt.timestep * self.spec.frame_skip
-        self.model = mjx.put_model(m)
-        self._data0 = mjx.make_data(self.model)
+        self._mj_model, self._warp_data = m, {}
+        self.model = mjx.put_model(m, impl=impl)
+        self._data0 = self._make_data(1)
         self.qpos0 = jnp.asarray(m.qpos0, self.dtype)
+
+    def _make_data(self, b: int) -> mjx.Data:
+        """One env's mjx.Data at the model's reset; impl "warp" sizes its pools for b envs."""
+        if self.impl == "jax":
+            return mjx.make_data(self.model)
+        if b not in self._warp_data:
+            self._warp_data[b] = mjx.make_data(self._mj_model, impl="warp", naconmax=WARP_CONTACTS_PER_ENV * b,
+                                               njmax=WARP_CONSTRAINTS_PER_ENV)
+        return self._warp_data[b]
 
     def init(self, qpos, qvel) -> mjx.Data:
         """qpos [B, nq], qvel [B, nv] -> batched mjx.Data at gymnasium's reset (zero warm start)."""
         b = jnp.shape(qpos)[0]
+        qpos, qvel = jnp.asarray(qpos, self.dtype), jnp.asarray(qvel, self.dtype)
+        if self.impl == "warp":  # vmap keeps the pooled (all-env) fields unbatched
+            d0 = self._make_data(b)
+            return jax.vmap(lambda q, v: d0.replace(qpos=q, qvel=v))(qpos, qvel)
         data = jax.tree.map(lambda x: jnp.broadcast_to(x, (b,) + x.shape), self._data0)
-        return data.replace(qpos=jnp.asarray(qpos, self.dtype), qvel=jnp.asarray(qvel, self.dtype))
+        return data.replace(qpos=qpos, qvel=qvel)
 
     def reset_where(self, done, data: mjx.Data, qpos, qvel) -> mjx.Data:
         """Envs with done [B] restart from qpos [B, nq], qvel [B, nv]; derived fields are
@@ -108,7 +138,7 @@ class MjxBackend:
             d = d.replace(ctrl=a.astype(d.ctrl.dtype))
             return jax.lax.fori_loop(0, n, lambda _, d: mjx.step(model, d), d)
 
-        if jax.default_backend() == "cpu" and action.shape[0] > CPU_CHUNK:
+        if self.impl == "jax" and jax.default_backend() == "cpu" and action.shape[0] > CPU_CHUNK:
             new = _chunked_vmap(one, CPU_CHUNK, data, action)
         else:
             new = jax.vmap(one)(data, action)

@@ -2,7 +2,7 @@
 vmapped) and of the 4-agent CQL epoch, summed per kernel on the device's streams.
 
     source experiments/gpu/setup.sh
-    python3 experiments/gpu/profile.py OUT.json [--runs 1 16] [--updates 200] [--keep-traces DIR]
+    python3 experiments/gpu/kernel_profile.py OUT.json [--runs 1 16] [--updates 200] [--keep-traces DIR]
                                                 [--hlo DIR]
 
 One JSON record per program: wall seconds of the traced calls, the device's busy time (the sum
