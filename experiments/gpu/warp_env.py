@@ -69,7 +69,7 @@ def main():
     for impl in ("warp", "jax"):
         for row in bench_envs(backends=("mjx",), batch_sizes=tuple(args.batches), steps=args.steps,
                               include_gymnasium=False, env_options={"mjx": {"impl": impl}}):
-            write({**row, "impl": impl})
+            write(row)
 
 
 if __name__ == "__main__":

@@ -44,7 +44,7 @@ def _bench_jax(env, batch: int, steps: int, seed: int) -> dict:
     wall = time.perf_counter() - t0
     row = _row(env.name, env.backend, batch, steps, wall, compile_s, jax.default_backend())
     if env.backend == "mjx":
-        row["solver"] = (env.impl.iterations, env.impl.ls_iterations)
+        row["solver"], row["impl"] = (env.impl.iterations, env.impl.ls_iterations), env.impl.impl
     else:
         row["nthread"] = env.impl.threads(batch)
     return row
