@@ -360,6 +360,19 @@ def test_bench_envs_smoke():
     assert rows[0]["compile_s"] > 0 and rows[-1]["compile_s"] is None
 
 
+def test_mjx_warp_vmapped_over_runs_equals_separate_runs():
+    """impl "warp" pools contacts over the env batch; vmapped over R runs (as a sweep does) each
+    run still steps as it does alone."""
+    env = mjx_env("hopper", "warp")
+    keys = jax.random.split(jax.random.key(0), 3)
+    actions = jax.random.uniform(jax.random.key(1), (3, 4, env.action_dim), jnp.float32, -1, 1)
+    _, tr = jax.jit(jax.vmap(env.step))(jax.vmap(lambda k: env.reset(k, 4))(keys), actions)
+    for i in range(3):
+        _, one = jax.jit(env.step)(env.reset(keys[i], 4), actions[i])
+        np.testing.assert_array_equal(tr.next_obs[i], one.next_obs)
+        np.testing.assert_array_equal(tr.reward[i], one.reward)
+
+
 def test_mjx_impl_errors():
     with pytest.raises(ValueError, match="unknown MJX impl 'cuda'; valid: jax, warp"):
         make_env("hopper", "mjx", impl="cuda")
