@@ -7,6 +7,7 @@ the device is named in every record so figures are never compared across machine
 from __future__ import annotations
 
 import dataclasses
+import importlib.util
 import os
 import platform
 import time
@@ -234,8 +235,11 @@ def run(what: str = "all", small: bool | None = None) -> list[dict]:
     if what in ("update", "all"):
         records += bench_update(steps=50 if small else 1000, hidden=(64, 64) if small else (256, 256))
     if what in ("env", "all"):
-        records += bench_envs(batch_sizes=(1, 16) if small else (1, 16, 256, 4096),
-                              steps=20 if small else 200, mujoco_max_batch=256)
+        env_sizes = {"batch_sizes": (1, 16) if small else (1, 16, 256, 4096), "steps": 20 if small else 200}
+        records += bench_envs(**env_sizes, mujoco_max_batch=256)
+        if importlib.util.find_spec("warp") is not None:  # MJX's MuJoCo Warp implementation too
+            records += bench_envs(**env_sizes, backends=("mjx",), include_gymnasium=False,
+                                  env_options={"mjx": {"impl": "warp"}})
     if what in ("pretrain", "all"):
         records += bench_pretrain(n_agents=(4,) if small else (4, 12), unrolls=(1,) if small else (1, 4),
                                   steps=20 if small else 1000,
