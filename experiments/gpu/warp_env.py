@@ -2,7 +2,7 @@
 backend, then throughput beside MJX's JAX implementation, in one process.
 
     source experiments/gpu/setup.sh; bash experiments/gpu/warp_install.sh
-    python3 experiments/gpu/warp_env.py OUT.jsonl [--batches 1 16 256 4096] [--steps 100]
+    python3 experiments/gpu/warp_env.py OUT.jsonl [--batches 1 16 256 4096] [--steps 100] [--envs ...]
 
 Parity: 64 episodes per env from gymnasium's reset distribution (the C MuJoCo backend's float64
 states, given to both backends) under the same random actions: the largest obs error over the
@@ -56,6 +56,7 @@ def main():
     p.add_argument("out")
     p.add_argument("--batches", type=int, nargs="+", default=[1, 16, 256, 4096])
     p.add_argument("--steps", type=int, default=100)
+    p.add_argument("--envs", nargs="+", default=list(ENV_NAMES), choices=ENV_NAMES)
     args = p.parse_args()
     info = device_info()
 
@@ -64,12 +65,12 @@ def main():
             f.write(json.dumps({**row, **info}) + "\n")
         print(json.dumps(row), flush=True)
 
-    for name in ENV_NAMES:
+    for name in args.envs:  # each env's parity, then its warp and jax rows: a cut run keeps whole envs
         write(parity(name))
-    for impl in ("warp", "jax"):
-        for row in bench_envs(backends=("mjx",), batch_sizes=tuple(args.batches), steps=args.steps,
-                              include_gymnasium=False, env_options={"mjx": {"impl": impl}}):
-            write(row)
+        for impl in ("warp", "jax"):
+            for row in bench_envs(env_names=(name,), backends=("mjx",), batch_sizes=tuple(args.batches),
+                                  steps=args.steps, include_gymnasium=False, env_options={"mjx": {"impl": impl}}):
+                write(row)
 
 
 if __name__ == "__main__":
