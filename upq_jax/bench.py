@@ -160,6 +160,19 @@ def finetune_inputs(runs: int, loop, env_name: str = "hopper", backend: str = "m
     return env, spec, offline, states, hps
 
 
+def time_beside_host_eval(epoch_fn, host_eval, states, hps, offline, repeats: int) -> float:
+    """Median seconds of one epoch with `host_eval()` running in a worker thread beside it, as
+    the pipeline's eval_on "host" runs them (`time_fn`'s warm call included)."""
+    with ThreadPoolExecutor(1) as worker:
+        def epoch_beside_host_eval():
+            pending = worker.submit(lambda: jax.block_until_ready(host_eval()))
+            out = jax.block_until_ready(epoch_fn(states, hps, offline, 1))
+            pending.result()
+            return out
+
+        return time_fn(epoch_beside_host_eval, repeats)[0]
+
+
 def bench_finetune(runs: tuple[int, ...] = (1, 16), env_name: str = "hopper", backend: str = "mujoco",
                    env_steps: int = 1000, updates: int = 1000, eval_episodes: int = 10,
                    hidden=(256, 256), size: int = 1_000_000, epochs: int = 200, repeats: int = 2,
@@ -205,15 +218,8 @@ def bench_finetune(runs: tuple[int, ...] = (1, 16), env_name: str = "hopper", ba
         jax.block_until_ready(host())
         rec["compile_host_eval_s"] = time.perf_counter() - t0
         rec["host_eval_s"], _ = time_fn(host, repeats)
-        epoch_fn = F.make_epoch_fn(env, loop, "epoch")
-        with ThreadPoolExecutor(1) as worker:
-            def epoch_beside_host_eval():
-                pending = worker.submit(lambda: jax.block_until_ready(host()))
-                out = jax.block_until_ready(epoch_fn(states, hps, offline, 1))
-                pending.result()
-                return out
-
-            rec["epoch_host_eval_s"], _ = time_fn(epoch_beside_host_eval, repeats)
+        rec["epoch_host_eval_s"] = time_beside_host_eval(F.make_epoch_fn(env, loop, "epoch"), host, states, hps,
+                                                         offline, repeats)
         if "train_s" in rec and "train_uniform_s" in rec:
             rec["density_s"] = rec["train_s"] - rec["train_uniform_s"]
         rec["projected_run_minutes"] = epochs * rec["epoch_eval_s"] / 60

@@ -1,0 +1,53 @@
+"""The fine-tuning benchmark's sweep / one-run ratio in one process, each run count timed as the
+pipeline runs it by default (`pipeline.eval_site`, eval_on "auto"): fewer than
+`HOST_EVAL_MIN_RUNS` runs evaluate during collection, larger sweeps on the host CPU beside the
+epoch. Hopper, C MuJoCo backend, full sizes (a fresh agent, a random 1M-transition dataset).
+
+    source experiments/gpu/setup.sh; python3 experiments/gpu/sweep_ratio.py OUT.jsonl [--runs 1 16]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import jax
+
+from upq_jax import bench
+from upq_jax import finetune as F
+from upq_jax.pipeline import HOST_EVAL_MIN_RUNS
+
+
+def main():
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("out")
+    p.add_argument("--runs", type=int, nargs="+", default=[1, 16])
+    p.add_argument("--repeats", type=int, default=2)
+    p.add_argument("--env-steps", type=int, default=1000)
+    p.add_argument("--updates", type=int, default=1000)
+    p.add_argument("--size", type=int, default=1_000_000)
+    args = p.parse_args()
+    loop = F.LoopConfig(env_steps=args.env_steps, updates=args.updates)
+    epoch_s = {}
+    for r in args.runs:
+        env, spec, offline, states, hps = bench.finetune_inputs(r, loop, size=args.size)
+        keys = jax.random.split(jax.random.key(3), r)
+        site = "host" if r >= HOST_EVAL_MIN_RUNS else "collect"
+        if site == "host":
+            host = lambda: F.host_eval(env, spec, loop.eval_episodes, states.agent.actor, keys)  # noqa: E731
+            secs = bench.time_beside_host_eval(F.make_epoch_fn(env, loop, "epoch"), host, states, hps, offline,
+                                               args.repeats)
+        else:
+            fn = F.make_epoch_fn(env, loop, "epoch", evaluate=True)
+            secs, _ = bench.time_fn(lambda fn=fn: fn(states, hps, offline, 1, keys), args.repeats)
+        epoch_s[r] = secs
+        row = {"bench": "sweep_ratio", "runs": r, "eval_site": site, "epoch_s": secs,
+               "ratio_to_first": secs / epoch_s[args.runs[0]], "env_steps": loop.env_steps,
+               "updates": loop.updates, **bench.device_info()}
+        with open(args.out, "a") as f:
+            f.write(json.dumps(row) + "\n")
+        print(json.dumps(row), flush=True)
+
+
+if __name__ == "__main__":
+    main()
