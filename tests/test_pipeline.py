@@ -265,10 +265,10 @@ def test_eval_site_choices(monkeypatch):
     assert P_.eval_site(cfg) == "collect"  # auto on a CPU-only machine
     assert P_.eval_site(dataclasses.replace(cfg, eval_on="host")) == "host"
     monkeypatch.setattr(P_.jax, "default_backend", lambda: "gpu")
-    assert P_.eval_site(cfg) == "collect"  # auto beside an accelerator: 4 runs are too few for the host
-    cfg = dataclasses.replace(cfg, seeds=P_.HOST_EVAL_MIN_RUNS // len(cfg.betas))
-    assert P_.eval_site(cfg) == "host"  # ... a sweep of 16 runs, C MuJoCo backend
-    assert P_.eval_site(dataclasses.replace(cfg, seeds=cfg.seeds - 1)) == "collect"
+    assert P_.eval_site(cfg) == "collect"  # fine-tuning's auto beside an accelerator: the collection scan
+    cfg = dataclasses.replace(cfg, seeds=16 // len(cfg.betas))
+    assert P_.eval_site(cfg) == "collect"  # ... for a 16-run sweep too
+    assert P_.eval_site(dataclasses.replace(cfg, eval_on="host")) == "host"
     assert P_.eval_site(C.preset("paper")[1]) == "host"  # pretraining: the host beside an accelerator
     assert P_.eval_site(dataclasses.replace(cfg, backend="mjx")) == "collect"
     with pytest.raises(ValueError, match="needs --finetune.backend mujoco"):

@@ -93,8 +93,8 @@ class FinetuneConfig:
     eval_on: Literal["auto", "collect", "host"] = "auto"
     """where evaluations run: "collect" plays them in the collection scan on the training
     device; "host" on the host CPU in a worker thread while the accelerator trains (mujoco
-    backend only; faster on a GPU for sweeps of 16+ runs, slower for one run); "auto" picks host
-    for 16+ runs beside an accelerator and collect otherwise"""
+    backend only; slower for one run, host-dependent for 16: see `pipeline.eval_site`); "auto"
+    is collect"""
     ckpt_every: int = 10
     backend: Backend = "mujoco"
     """environment backend for collection and evaluation"""

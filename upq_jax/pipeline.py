@@ -369,15 +369,15 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
     return d
 
 
-HOST_EVAL_MIN_RUNS = 16
-"""Fine-tuning sweeps of fewer runs evaluate in the collection scan under "auto". H100, hopper,
-same process: 1 run 1.31 s per epoch in the collection against 1.89 s with the host's
-evaluation (1.46 s alone) outlasting the 0.93 s epoch beside it; 16 runs 3.34 s against 3.19 s."""
-
-
 def eval_site(cfg: C.PretrainConfig | C.FinetuneConfig) -> str:
     """Where a stage evaluates: "host" (a CPU worker thread beside the accelerator) or on the
-    training device ("device" when pretraining, "collect" when fine-tuning)."""
+    training device ("device" when pretraining, "collect" when fine-tuning).
+
+    "auto" is the host for pretraining beside an accelerator (C MuJoCo backend) and the
+    collection scan for fine-tuning at any run count: host evaluation of a 16-run sweep (H100,
+    hopper) was 1.05 x faster on one host (3.19 s per epoch against 3.34) and 1.20 x slower on
+    another (5.92 s against 4.95), its 160 C MuJoCo envs competing with the collection's for the
+    host's cores; for one run it is slower (1.89 s against 1.31)."""
     stage, inline = ("finetune", "collect") if isinstance(cfg, C.FinetuneConfig) else ("pretrain", "device")
     try:
         jax.devices("cpu")
@@ -392,8 +392,8 @@ def eval_site(cfg: C.PretrainConfig | C.FinetuneConfig) -> str:
                          f"add cpu to it or use --{stage}.eval-on {inline}")
     if cfg.eval_on != "auto":
         return cfg.eval_on
-    few_runs = isinstance(cfg, C.FinetuneConfig) and len(cfg.betas) * cfg.seeds < HOST_EVAL_MIN_RUNS
-    host = host_ok and cfg.backend == "mujoco" and jax.default_backend() != "cpu" and not few_runs
+    finetune = isinstance(cfg, C.FinetuneConfig)
+    host = host_ok and cfg.backend == "mujoco" and jax.default_backend() != "cpu" and not finetune
     return "host" if host else inline
 
 
