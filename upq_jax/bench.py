@@ -162,7 +162,7 @@ def finetune_inputs(runs: int, loop, env_name: str = "hopper", backend: str = "m
 
 def time_beside_host_eval(epoch_fn, host_eval, states, hps, offline, repeats: int) -> float:
     """Median seconds of one epoch with `host_eval()` running in a worker thread beside it, as
-    the pipeline's eval_on "host" runs them (`time_fn`'s warm call included)."""
+    the pipeline's eval_on "host" runs them (after `time_fn`'s untimed warm call)."""
     with ThreadPoolExecutor(1) as worker:
         def epoch_beside_host_eval():
             pending = worker.submit(lambda: jax.block_until_ready(host_eval()))
