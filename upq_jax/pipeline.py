@@ -378,7 +378,8 @@ def eval_site(cfg: C.PretrainConfig | C.FinetuneConfig) -> str:
     hopper) was 1.05 x faster on one host (3.19 s per epoch against 3.34) and 1.20 x slower on
     another (5.92 s against 4.95), its 160 C MuJoCo envs competing with the collection's for the
     host's cores; for one run it is slower (1.89 s against 1.31)."""
-    stage, inline = ("finetune", "collect") if isinstance(cfg, C.FinetuneConfig) else ("pretrain", "device")
+    finetune = isinstance(cfg, C.FinetuneConfig)
+    stage, inline = ("finetune", "collect") if finetune else ("pretrain", "device")
     try:
         jax.devices("cpu")
         host_ok = True
@@ -392,8 +393,9 @@ def eval_site(cfg: C.PretrainConfig | C.FinetuneConfig) -> str:
                          f"add cpu to it or use --{stage}.eval-on {inline}")
     if cfg.eval_on != "auto":
         return cfg.eval_on
-    finetune = isinstance(cfg, C.FinetuneConfig)
-    host = host_ok and cfg.backend == "mujoco" and jax.default_backend() != "cpu" and not finetune
+    if finetune:
+        return inline
+    host = host_ok and cfg.backend == "mujoco" and jax.default_backend() != "cpu"
     return "host" if host else inline
 
 
