@@ -8,6 +8,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from npref import arrays
 
 from upq_jax.envs import (
     DATASET_KINDS,
@@ -290,7 +291,8 @@ def test_termination_autoreset_and_episode_stats():
 
 @pytest.mark.parametrize("backend", ["mujoco", "mjx"])
 def test_jit_vmap_scan(backend):
-    """step vmapped over a leading runs axis [R, B] inside a jitted scan, with truncation."""
+    """step (and step_begin / step_end) vmapped over a leading runs axis [R, B] inside a jitted
+    scan, with truncation."""
     env = make_env("halfcheetah", backend, max_episode_steps=20)
     r, b, steps = 2, 2, 23
     states = jax.vmap(lambda k: env.reset(k, b))(jax.random.split(jax.random.key(6), r))
@@ -300,6 +302,10 @@ def test_jit_vmap_scan(backend):
     assert tr.next_obs.shape == (steps, r, b, env.obs_dim)
     assert np.asarray(tr.truncated[19]).all() and not np.asarray(tr.truncated[:19]).any()
     assert np.asarray(final.num_episodes == 1).all() and np.asarray(final.t == 3).all()
+    # the step in two halves (the mujoco backend's physics on a host thread between them)
+    halves = jax.jit(lambda s, a: jax.lax.scan(jax.vmap(lambda s, a: env.step_end(env.step_begin(s, a))), s, a))
+    for x, y in zip(arrays((final, tr)), arrays(halves(states, actions)), strict=True):
+        np.testing.assert_array_equal(x, y)
     # reference: each run alone on the exact backend
     exact = make_env("halfcheetah", "mujoco", max_episode_steps=20)
     for i in range(r):

@@ -87,6 +87,29 @@ def test_eval_during_collection_equals_separate_eval(max_steps):
     np.testing.assert_array_equal(m["train_return_sum"], mp["train_return_sum"])
 
 
+@pytest.mark.parametrize("max_steps, n_chunks", [(12, 2), (30, 1)])
+def test_eval_during_training_equals_separate_eval(max_steps, n_chunks):
+    """eval_in="train": the episodes step beside the updates (fewer steps than updates, then
+    more, which finish after the training): the standalone evaluation's returns and the same
+    run as without evaluation, bit for bit."""
+    env = make_env("hopper", "mujoco", max_episode_steps=max_steps)
+    loop = F.LoopConfig(env_steps=20, updates=20, batch_size=32, density_batch_size=32, eval_episodes=2,
+                        eval_in="train")
+    st = F.init_runs(jax.random.split(jax.random.key(5), 2), AGENT, OFF, env, loop, capacity=100,
+                     density_hidden=(32, 32))
+    hps, ek = pytree.stack([hp(0.1), hp(0.0)]), jax.random.split(jax.random.key(6), 2)
+    fused, m = F.make_epoch_fn(env, loop, evaluate=True)(st, hps, OFF, n_chunks, ek)
+    plain, mp = F.make_epoch_fn(env, loop)(st, hps, OFF, n_chunks)
+    np.testing.assert_array_equal(m["eval_return"], F.make_eval_fn(env, SPEC, 2)(st.agent.actor, ek))
+    for a, b in zip(arrays(fused), arrays(plain), strict=True):
+        np.testing.assert_array_equal(a, b)
+    assert set(m) == set(mp) | {"eval_return"}
+    for k in mp:  # epoch means: a chunk split around the episodes' end may sum in another order
+        np.testing.assert_allclose(m[k], mp[k], rtol=1e-6)
+    with pytest.raises(ValueError, match="eval_in 'train' needs phase 'epoch' or 'train'"):
+        F.make_epoch_fn(env, loop, "collect", evaluate=True)
+
+
 def test_host_eval_in_a_worker_thread_equals_device_eval():
     """eval_on="host": the evaluation runs in a worker thread while an epoch trains; both results
     are those of running each alone."""

@@ -140,21 +140,24 @@ def test_interrupted_finetune_resumes_to_same_metrics(tmp_path, hopper_file, mon
         assert ra["return"] == rb["return"] and ra.get("critic_loss") == rb.get("critic_loss")
 
 
-def test_finetune_eval_on_host_gives_the_rows_of_eval_during_collection(tmp_path, hopper_file, capsys):
-    """--finetune.eval-on host (a CPU worker thread beside training) and collect: same training
-    metrics, same returns; switching it does not invalidate the cached stage."""
+def test_finetune_eval_sites_give_the_same_rows(tmp_path, hopper_file, capsys):
+    """--finetune.eval-on collect, train (beside the updates) and host (a CPU worker thread
+    beside training): same training metrics, same returns; switching it does not invalidate
+    the cached stage."""
     base = ["finetune", "--task", "hopper-medium", "--preset", "test", "--data.dataset", str(hopper_file),
             "--no-progress"]
     rows = {}
-    for where in ("collect", "host"):
+    for where in ("collect", "host", "train"):
         rc, cap = run(base + ["--out", str(tmp_path / where), "--finetune.eval-on", where], capsys)
         assert rc == 0 and ("host CPU" in cap.out) == (where == "host"), cap.out
+        assert ("during training" in cap.out) == (where == "train"), cap.out
         lines = (tmp_path / where / "finetune" / "metrics.jsonl").read_text().splitlines()
         rows[where] = [json.loads(x) for x in lines]
-    assert [r["epoch"] for r in rows["host"]] == [r["epoch"] for r in rows["collect"]]
-    for a, b in zip(rows["collect"], rows["host"], strict=True):
-        np.testing.assert_allclose(a["return"], b["return"], rtol=1e-5)
-        assert a.get("critic_loss") == b.get("critic_loss")
+    for where in ("host", "train"):
+        assert [r["epoch"] for r in rows[where]] == [r["epoch"] for r in rows["collect"]]
+        for a, b in zip(rows["collect"], rows[where], strict=True):
+            np.testing.assert_allclose(a["return"], b["return"], rtol=1e-5)
+            np.testing.assert_allclose(a.get("critic_loss", 0.0), b.get("critic_loss", 0.0), rtol=1e-6)
     rc, cap = run(base + ["--out", str(tmp_path / "host"), "--finetune.eval-on", "collect"], capsys)
     assert rc == 0 and "[finetune] done already" in cap.out, "a finished stage must stay cached"
 

@@ -181,12 +181,14 @@ def bench_finetune(runs: tuple[int, ...] = (1, 16), env_name: str = "hopper", ba
     (UPQ update, and the density net's share: balanced minus uniform sampling) and evaluation,
     and the projected wall time of `epochs` epochs as the pipeline runs them: each epoch
     evaluates the policy it starts from, during its collection (`epoch_eval_s`, eval_on
-    "collect") or on the host CPU in a worker thread while it runs (`epoch_host_eval_s`,
-    eval_on "host"). `phases` picks the split's parts to time (the whole epoch always is)."""
+    "collect"), during its training (`epoch_train_eval_s`, eval_on "train") or on the host CPU
+    in a worker thread while it runs (`epoch_host_eval_s`, eval_on "host"). `phases` picks the
+    split's parts to time (the whole epoch always is)."""
     from upq_jax import finetune as F
 
     loop = F.LoopConfig(env_steps=env_steps, updates=updates, eval_episodes=eval_episodes)
     uniform = dataclasses.replace(loop, sampling="uniform")
+    beside_updates = dataclasses.replace(loop, eval_in="train")
     records = []
     for r in runs:
         env, spec, offline, states, hps = finetune_inputs(r, loop, env_name, backend, hidden, size, epochs)
@@ -195,9 +197,9 @@ def bench_finetune(runs: tuple[int, ...] = (1, 16), env_name: str = "hopper", ba
                "updates": updates, "eval_episodes": eval_episodes, "hidden": list(hidden)}
         timed = {"collect": (loop, "collect", False), "train": (loop, "train", False),
                  "train_uniform": (uniform, "train", False), "epoch": (loop, "epoch", False),
-                 "epoch_eval": (loop, "epoch", True)}
+                 "epoch_eval": (loop, "epoch", True), "epoch_train_eval": (beside_updates, "epoch", True)}
         for name, (lc, phase, evaluate) in timed.items():
-            if name not in (*phases, "epoch", "epoch_eval"):
+            if name not in (*phases, "epoch", "epoch_eval", "epoch_train_eval"):
                 continue
             fn = F.make_epoch_fn(env, lc, phase, evaluate=evaluate)
             args = (eval_keys,) if evaluate else ()
@@ -223,6 +225,7 @@ def bench_finetune(runs: tuple[int, ...] = (1, 16), env_name: str = "hopper", ba
         if "train_s" in rec and "train_uniform_s" in rec:
             rec["density_s"] = rec["train_s"] - rec["train_uniform_s"]
         rec["projected_run_minutes"] = epochs * rec["epoch_eval_s"] / 60
+        rec["projected_run_minutes_train_eval"] = epochs * rec["epoch_train_eval_s"] / 60
         rec["projected_run_minutes_host_eval"] = epochs * rec["epoch_host_eval_s"] / 60
         rec["projected_run_minutes_separate_eval"] = epochs * (rec["epoch_s"] + rec["eval_s"]) / 60
         rec.update(device_info())

@@ -90,11 +90,11 @@ class FinetuneConfig:
     """evaluate after every k epochs and the last (played during the next epoch's collection)"""
     eval_episodes: int = 10
     """episodes per evaluation (deterministic ensemble policy)"""
-    eval_on: Literal["auto", "collect", "host"] = "auto"
+    eval_on: Literal["auto", "collect", "train", "host"] = "auto"
     """where evaluations run: "collect" plays them in the collection scan on the training
-    device; "host" on the host CPU in a worker thread while the accelerator trains (mujoco
-    backend only; slower for one run, host-dependent for 16: see `pipeline.eval_site`); "auto"
-    is collect"""
+    device; "train" in the training scan, one env step per update (the mujoco backend's physics
+    on the host beside the update); "host" on the host CPU in a worker thread while the
+    accelerator trains (mujoco backend only); "auto" is collect (see `pipeline.eval_site`)"""
     ckpt_every: int = 10
     backend: Backend = "mujoco"
     """environment backend for collection and evaluation"""

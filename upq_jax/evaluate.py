@@ -25,25 +25,34 @@ def episode_returns(
 
 def rollout_returns(env, act_fn: Callable, params, state) -> tuple[jax.Array, jax.Array]:
     """`episode_returns` from given fresh episodes: an `EnvState` [E] -> (returns [E], lengths [E])."""
-    num_episodes = state.obs.shape[0]
+    _, ret, length, _ = rollout_steps(env, act_fn, params, rollout_init(state), env.max_episode_steps)
+    return ret, length
+
+
+def rollout_init(state) -> tuple:
+    """The carry of a rollout from fresh episodes `state` [E]: (state, returns [E], lengths [E],
+    alive [E]); `rollout_tally` advances it, `rollout_steps` plays it on."""
+    n = state.obs.shape[0]
+    return state, jnp.zeros((n,), jnp.float32), jnp.zeros((n,), jnp.int32), jnp.ones((n,), bool)
+
+
+def rollout_tally(carry: tuple, state, tr) -> tuple:
+    """A rollout carry after one env step that gave `state` and Transition `tr`: each episode
+    counts from its reset to its first end."""
+    _, ret, length, alive = carry
+    ret = ret + jnp.where(alive, tr.reward, 0.0)
+    length = length + alive.astype(jnp.int32)
+    return state, ret, length, alive & ~(tr.terminated | tr.truncated)
+
+
+def rollout_steps(env, act_fn: Callable, params, carry: tuple, steps: int) -> tuple:
+    """`steps` env steps of the policy from a rollout carry (a `lax.scan`)."""
 
     def body(carry, _):
-        state, ret, length, alive = carry
-        action = act_fn(params, state.obs)
-        state, tr = env.step(state, action)
-        ret = ret + jnp.where(alive, tr.reward, 0.0)
-        length = length + alive.astype(jnp.int32)
-        alive = alive & ~(tr.terminated | tr.truncated)
-        return (state, ret, length, alive), None
+        state, tr = env.step(carry[0], act_fn(params, carry[0].obs))
+        return rollout_tally(carry, state, tr), None
 
-    init = (
-        state,
-        jnp.zeros((num_episodes,), jnp.float32),
-        jnp.zeros((num_episodes,), jnp.int32),
-        jnp.ones((num_episodes,), bool),
-    )
-    (_, ret, length, _), _ = jax.lax.scan(body, init, None, length=env.max_episode_steps)
-    return ret, length
+    return jax.lax.scan(body, carry, None, length=steps)[0] if steps else carry
 
 
 def many_episode_returns(env, act_fn: Callable, params, keys: jax.Array, num_episodes: int) -> jax.Array:

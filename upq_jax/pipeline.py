@@ -286,8 +286,10 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
         raise ValueError(f"{ensemble_path}: ensemble dims ({spec.obs_dim}, {spec.action_dim}) do not "
                          f"match {st.task} ({env.obs_dim}, {env.action_dim})")
     runs = run_grid(cfg)
+    eval_on = eval_site(cfg)
     loop_cfg = F.LoopConfig(cfg.env_steps_per_epoch, cfg.updates_per_epoch, cfg.batch_size,
-                            cfg.density_batch_size, cfg.sampling, eval_episodes=cfg.eval_episodes)
+                            cfg.density_batch_size, cfg.sampling, eval_episodes=cfg.eval_episodes,
+                            eval_in="train" if eval_on == "train" else "collect")
     capacity = cfg.online_capacity or cfg.epochs * cfg.env_steps_per_epoch
     key = jax.random.key(cfg.seed)
     k_runs, k_eval = jax.random.split(key)
@@ -306,13 +308,13 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
     train_fn = F.make_epoch_fn(env, loop_cfg, mesh=mesh)
     train_eval_fn = F.make_epoch_fn(env, loop_cfg, mesh=mesh, evaluate=True)
     eval_fn = F.make_eval_fn(env, spec, cfg.eval_episodes, mesh=mesh)
-    eval_on = eval_site(cfg)
     env_name = parse_task(st.task)[0]
     where = f"{mesh.size} devices" if mesh is not None else f"1 {jax.default_backend()} device"
     log(f"[finetune] {len(runs)} runs (betas {list(cfg.betas)} x {cfg.seeds} seeds; runs of one seed share "
         f"its random stream) x {cfg.epochs} epochs of {cfg.env_steps_per_epoch} env steps, "
         f"sampling={cfg.sampling}, backend={cfg.backend}, on {where}; evaluation on the "
-        + ("host CPU, beside training" if eval_on == "host" else "training device, during collection"))
+        + {"host": "host CPU, beside training", "train": "training device, during training"}.get(
+            eval_on, "training device, during collection"))
 
     run_seeds = jax.numpy.asarray([r["seed"] for r in runs])
 
@@ -371,7 +373,8 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
 
 def eval_site(cfg: C.PretrainConfig | C.FinetuneConfig) -> str:
     """Where a stage evaluates: "host" (a CPU worker thread beside the accelerator) or on the
-    training device ("device" when pretraining, "collect" when fine-tuning).
+    training device ("device" when pretraining; "collect" or "train" when fine-tuning: in the
+    collection's or the training's scan).
 
     "auto" is the host for pretraining beside an accelerator (C MuJoCo backend) and the
     collection scan for fine-tuning at any run count: host evaluation of a 16-run sweep (H100,

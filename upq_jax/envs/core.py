@@ -37,6 +37,19 @@ class EnvState:
     num_episodes: jax.Array
 
 
+@struct.dataclass
+class PendingStep:
+    """A step between `Env.step_begin` and `Env.step_end`: the state and action it started
+    from, the envs' next keys, the backend's (truncate [B], reset qpos [B, nq], reset qvel
+    [B, nv]) and its output (the mujoco backend's ticket [B], or the mjx step's result)."""
+
+    state: EnvState
+    action: jax.Array
+    keys: jax.Array
+    physics_args: tuple
+    physics_out: Any
+
+
 def _split(keys):
     """Per-env keys [B] -> (next keys [B], subkeys [B])."""
     ks = jax.vmap(jax.random.split)(keys)
@@ -91,12 +104,36 @@ class Env:
         The Transition holds the true next_obs; terminated = unhealthy, truncated = time limit
         and not terminated. Finished envs restart from fresh noise drawn from state.key.
         """
+        pending = self._before(state, action)
+        return self._after(pending, self.impl.step(state.physics, pending.action, *pending.physics_args))
+
+    def step_begin(self, state: EnvState, action) -> PendingStep:
+        """`step` in two halves: `step_end(step_begin(state, action))` equals `step(state,
+        action)`. The mujoco backend's begin starts the physics on a host thread and returns at
+        once, so device work ordered between the halves (`jax.lax.optimization_barrier` over
+        the pending step and that work's inputs, then over its outputs) runs beside it; the mjx
+        backend steps in `step_begin`."""
+        pending = self._before(state, action)
+        begin = getattr(self.impl, "step_begin", self.impl.step)
+        return pending.replace(physics_out=begin(state.physics, pending.action, *pending.physics_args))
+
+    def step_end(self, pending: PendingStep) -> tuple[EnvState, Transition]:
+        """The (state, Transition) of a `step_begin` (waits for the host's physics)."""
+        end = getattr(self.impl, "step_end", lambda out: out)
+        return self._after(pending, end(pending.physics_out))
+
+    def _before(self, state: EnvState, action) -> PendingStep:
         action = jnp.asarray(action, jnp.float32)
-        t = state.t + 1
-        at_limit = t >= self.max_episode_steps
+        at_limit = state.t + 1 >= self.max_episode_steps
         keys, sub = _split(state.key)
         q0, v0 = self._sample_init(sub)
-        physics, qpos, qvel, reward, terminated, cur_q, cur_v = self.impl.step(state.physics, action, at_limit, q0, v0)
+        return PendingStep(state, action, keys, (at_limit, q0, v0), None)
+
+    def _after(self, pending: PendingStep, physics_out) -> tuple[EnvState, Transition]:
+        state, action = pending.state, pending.action
+        physics, qpos, qvel, reward, terminated, cur_q, cur_v = physics_out
+        t = state.t + 1
+        at_limit = pending.physics_args[0]
         next_obs = self.spec.obs(qpos, qvel)
         truncated = at_limit & ~terminated
         done = terminated | at_limit
@@ -109,7 +146,7 @@ class Env:
             physics=physics,
             obs=obs,
             t=zero(t),
-            key=keys,
+            key=pending.keys,
             episode_return=zero(ep_return),
             episode_length=zero(ep_length),
             last_return=jnp.where(done, ep_return, state.last_return),

@@ -8,10 +8,12 @@ terminations are evaluated on the host in float64 with gymnasium's formulas (`En
 
 from __future__ import annotations
 
+import itertools
 import math
 import os
 import threading
 import time
+from concurrent.futures import Future, ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
@@ -97,6 +99,9 @@ class MujocoBackend:
         self.qpos0 = jnp.asarray(m.qpos0, jnp.float32)
         self._batches: dict[int, tuple[mj_batch.Batch, threading.Lock]] = {}
         self._lock = threading.Lock()
+        self._worker: ThreadPoolExecutor | None = None  # runs `step_begin`'s host work
+        self._pending: dict[int, Future] = {}
+        self._tickets = itertools.count()
 
     # ---- JAX side -------------------------------------------------------------------------
     def init(self, qpos, qvel) -> MujocoPhysics:
@@ -119,17 +124,39 @@ class MujocoBackend:
         qpos [B, nq], qvel [B, nv] after the step, reward [B], terminated [B], qpos, qvel of
         the physics returned, i.e. restarted where the episode ended).
         """
-        b, nq, nv = action.shape[0], self.nq, self.nv
+        operand = self._operand(physics, action, truncate, qpos0, qvel0)
+        return self._unpack(jax.pure_callback(self._host_step, self._out_shapes(action.shape[0]), operand,
+                                              vmap_method="broadcast_all"))
+
+    def step_begin(self, physics: MujocoPhysics, action, truncate, qpos0, qvel0) -> jax.Array:
+        """`step`'s host work started on a worker thread: its callback returns at once with a
+        ticket [B] (int32) for `step_end`, so device work ordered between the two runs while the
+        host steps the physics."""
+        operand = self._operand(physics, action, truncate, qpos0, qvel0)
+        ticket = jax.ShapeDtypeStruct(operand.shape[:1], jnp.int32)
+        return jax.pure_callback(self._host_begin, ticket, operand, vmap_method="broadcast_all")
+
+    def step_end(self, ticket: jax.Array):
+        """`step`'s result for a `step_begin` ticket [B] (waits for the host's work)."""
+        return self._unpack(jax.pure_callback(self._host_end, self._out_shapes(ticket.shape[0]), ticket,
+                                              vmap_method="broadcast_all"))
+
+    def _operand(self, physics: MujocoPhysics, action, truncate, qpos0, qvel0) -> jax.Array:
+        """One operand (the rows, then the float32 bits of action, truncate, qpos0, qvel0): the
+        callback converts each operand into a jax Array before it runs, which costs more per
+        operand than the copy."""
+        b = action.shape[0]
         packed_in = jnp.concatenate([action, truncate[:, None].astype(jnp.float32), qpos0, qvel0], axis=1)
-        # one operand (the rows, then packed_in's float32 bits): the callback converts each
-        # operand into a jax Array before it runs, which costs more per operand than the copy
-        operand = jnp.concatenate([physics.rows.reshape(b, -1), jax.lax.bitcast_convert_type(packed_in, jnp.uint32)],
-                                  axis=1)
-        out_shapes = (
-            jax.ShapeDtypeStruct(physics.rows.shape, jnp.uint32),
-            jax.ShapeDtypeStruct((b, 2 * (nq + nv) + 2), jnp.float32),
-        )
-        rows, out = jax.pure_callback(self._host_step, out_shapes, operand, vmap_method="broadcast_all")
+        return jnp.concatenate([physics.rows.reshape(b, -1), jax.lax.bitcast_convert_type(packed_in, jnp.uint32)],
+                               axis=1)
+
+    def _out_shapes(self, b: int):
+        return (jax.ShapeDtypeStruct((b, self.nstate, 2), jnp.uint32),
+                jax.ShapeDtypeStruct((b, 2 * (self.nq + self.nv) + 2), jnp.float32))
+
+    def _unpack(self, result):
+        rows, out = result
+        nq, nv = self.nq, self.nv
         qpos, qvel = out[:, :nq], out[:, nq : nq + nv]
         reward, terminated = out[:, nq + nv], out[:, nq + nv + 1] > 0.5
         cur_q, cur_v = out[:, nq + nv + 2 : 2 * nq + nv + 2], out[:, 2 * nq + nv + 2 :]
@@ -178,6 +205,23 @@ class MujocoBackend:
             if min(times) < best[0]:
                 best = (min(times), b)
         return best[1]
+
+    def _host_begin(self, operand):
+        """Start `_host_step` on the worker thread; -> ticket [...] (int32, `_host_end`'s key).
+        The operand is copied first: its buffer belongs to the runtime once the callback returns."""
+        operand = np.array(operand)
+        with self._lock:
+            ticket = next(self._tickets)
+            if self._worker is None:
+                self._worker = ThreadPoolExecutor(1, thread_name_prefix="mujoco-step")
+            self._pending[ticket] = self._worker.submit(self._host_step, operand)
+        return np.full(operand.shape[:-1], ticket, np.int32)
+
+    def _host_end(self, ticket):
+        """The result of the `_host_begin` whose ticket [...] this is (waits for it)."""
+        with self._lock:
+            pending = self._pending.pop(int(np.asarray(ticket).flat[0]))
+        return pending.result()
 
     def _host_step(self, operand):
         """operand uint32 [..., 2 nstate + A + 1 + nq + nv]: the state rows [nstate, 2], then the
