@@ -267,11 +267,13 @@ def test_eval_site_choices(monkeypatch):
     cfg = C.preset("paper")[2]
     assert P_.eval_site(cfg) == "collect"  # auto on a CPU-only machine
     assert P_.eval_site(dataclasses.replace(cfg, eval_on="host")) == "host"
+    assert P_.eval_site(dataclasses.replace(cfg, seeds=16 // len(cfg.betas))) == "collect"  # 16 runs, CPU only
     monkeypatch.setattr(P_.jax, "default_backend", lambda: "gpu")
     assert P_.eval_site(cfg) == "collect"  # fine-tuning's auto beside an accelerator: the collection scan
-    cfg = dataclasses.replace(cfg, seeds=16 // len(cfg.betas))
-    assert P_.eval_site(cfg) == "collect"  # ... for a 16-run sweep too
+    cfg = dataclasses.replace(cfg, seeds=P_.TRAIN_EVAL_MIN_RUNS // len(cfg.betas))
+    assert P_.eval_site(cfg) == "train"  # ... and the training scan for a 16-run sweep
     assert P_.eval_site(dataclasses.replace(cfg, eval_on="host")) == "host"
+    assert P_.eval_site(dataclasses.replace(cfg, eval_on="collect")) == "collect"
     assert P_.eval_site(C.preset("paper")[1]) == "host"  # pretraining: the host beside an accelerator
     assert P_.eval_site(dataclasses.replace(cfg, backend="mjx")) == "collect"
     with pytest.raises(ValueError, match="needs --finetune.backend mujoco"):
@@ -281,7 +283,7 @@ def test_eval_site_choices(monkeypatch):
         raise RuntimeError("Unknown backend: 'cpu' requested")
 
     monkeypatch.setattr(P_.jax, "devices", no_cpu)
-    assert P_.eval_site(cfg) == "collect"
+    assert P_.eval_site(cfg) == "train"
     with pytest.raises(ValueError, match="needs JAX's cpu platform"):
         P_.eval_site(dataclasses.replace(cfg, eval_on="host"))
     pre = C.preset("paper")[1]  # pretraining's on-device choice is called "device"

@@ -94,7 +94,8 @@ class FinetuneConfig:
     """where evaluations run: "collect" plays them in the collection scan on the training
     device; "train" in the training scan, one env step per update (the mujoco backend's physics
     on the host beside the update); "host" on the host CPU in a worker thread while the
-    accelerator trains (mujoco backend only); "auto" is collect (see `pipeline.eval_site`)"""
+    accelerator trains (mujoco backend only); "auto" is train for sweeps of 16+ runs beside an
+    accelerator with the mujoco backend, else collect (see `pipeline.eval_site`)"""
     ckpt_every: int = 10
     backend: Backend = "mujoco"
     """environment backend for collection and evaluation"""

@@ -371,16 +371,25 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
     return d
 
 
+# Fine-tuning's auto evaluates in the training scan from this many runs (C MuJoCo, beside an
+# accelerator). Twelfth lease's H100, hopper, one process: 16 runs 2.95 s per epoch there
+# against 3.35 s in the collection; 1 run 1.47 s against 1.13 (two callbacks per step cost more
+# than the 10 envs' physics they hide). Run counts between were not measured.
+TRAIN_EVAL_MIN_RUNS = 16
+
+
 def eval_site(cfg: C.PretrainConfig | C.FinetuneConfig) -> str:
     """Where a stage evaluates: "host" (a CPU worker thread beside the accelerator) or on the
     training device ("device" when pretraining; "collect" or "train" when fine-tuning: in the
     collection's or the training's scan).
 
-    "auto" is the host for pretraining beside an accelerator (C MuJoCo backend) and the
-    collection scan for fine-tuning at any run count: host evaluation of a 16-run sweep (H100,
-    hopper) was 1.05 x faster on one host (3.19 s per epoch against 3.34) and 1.20 x slower on
-    another (5.92 s against 4.95), its 160 C MuJoCo envs competing with the collection's for the
-    host's cores; for one run it is slower (1.89 s against 1.31)."""
+    "auto" is the host for pretraining beside an accelerator (C MuJoCo backend). For
+    fine-tuning it is the training scan for sweeps of `TRAIN_EVAL_MIN_RUNS` runs or more beside
+    an accelerator with the C MuJoCo backend (the evaluation's physics then overlaps the
+    updates), else the collection scan (also on a CPU-only machine, whose cores the physics and
+    the update share: one run 41.8 s per small epoch there against 37.2). The host site lost to
+    the collection on one H100 host (16 runs: 5.92 s against 4.95) and won on another (3.19
+    against 3.34); for one run it is slower (1.89 s against 1.31)."""
     finetune = isinstance(cfg, C.FinetuneConfig)
     stage, inline = ("finetune", "collect") if finetune else ("pretrain", "device")
     try:
@@ -396,10 +405,10 @@ def eval_site(cfg: C.PretrainConfig | C.FinetuneConfig) -> str:
                          f"add cpu to it or use --{stage}.eval-on {inline}")
     if cfg.eval_on != "auto":
         return cfg.eval_on
+    beside_accelerator = cfg.backend == "mujoco" and jax.default_backend() != "cpu"
     if finetune:
-        return inline
-    host = host_ok and cfg.backend == "mujoco" and jax.default_backend() != "cpu"
-    return "host" if host else inline
+        return "train" if beside_accelerator and len(cfg.betas) * cfg.seeds >= TRAIN_EVAL_MIN_RUNS else inline
+    return "host" if host_ok and beside_accelerator else inline
 
 
 @contextlib.contextmanager
