@@ -1,7 +1,7 @@
 """The device-side shell scripts: table1.sh's carry handling (a finished pretraining stage that
 travelled without its ensemble gets it back from the checkout's record, with done.json's
-mtime), detach.sh (a job that outlives the call that started it) and warp_install.sh (pieces
-joined only when all came)."""
+mtime; a fresh clone's missing folder is rebuilt from the record), detach.sh (a job that
+outlives the call that started it) and warp_install.sh (pieces joined only when all came)."""
 
 import os
 import shutil
@@ -52,6 +52,37 @@ def test_a_finished_stage_gets_its_ensemble_back_from_the_record(tmp_path):
     assert (pre / "ensemble.msgpack").read_bytes() == b"ENSEMBLE"
     # the fine-tuning fingerprint includes the file's mtime: the same in every lease
     assert os.stat(pre / "ensemble.msgpack").st_mtime == os.stat(pre / "done.json").st_mtime == 1_700_000_000
+
+
+def test_a_fresh_clone_rebuilds_a_finished_stage_from_its_record(tmp_path):
+    """No .runs/ at all: the task's folder is rebuilt from the record (config, dataset, the
+    pretraining's done.json with the stage fingerprint it carries, the ensemble)."""
+    import json
+
+    work, runs = tmp_path / "checkout", tmp_path / "runs"
+    rec = work / "experiments" / "results" / "lease-x" / "hopper-medium"
+    rec.mkdir(parents=True)
+    (rec / "ensemble.msgpack").write_bytes(b"ENSEMBLE")
+    (rec / "config.json").write_text('{"task": "hopper-medium", "preset": "paper"}')
+    (rec / "dataset.json").write_text('{"return_mean": 1.5}')
+    (rec / "pretrain_done.json").write_text(json.dumps({"fingerprint": "8c828dbf41ece2fa", "final_eval": {}}, indent=2))
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir()
+    (bin_dir / "python3").write_text("#!/bin/sh\nexit 0\n")
+    (bin_dir / "python3").chmod(0o755)
+    env = {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "UPQ_JAX_RUNS": str(runs), "UPQ_JAX_CARRY": ".runs"}
+    proc = subprocess.run(["bash", str(ROOT / "experiments" / "gpu" / "table1.sh"), str(tmp_path / "out"), "5",
+                           "hopper-medium", "walker2d-medium"], cwd=work, env=env, capture_output=True, text=True,
+                          timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    f = runs / "hopper-medium" / "paper"
+    assert json.loads((f / "pretrain" / "stage.json").read_text()) == {"fingerprint": "8c828dbf41ece2fa"}
+    assert (f / "pretrain" / "done.json").read_text() == (rec / "pretrain_done.json").read_text()
+    assert (f / "config.json").read_text() == (rec / "config.json").read_text() and (f / "dataset.json").exists()
+    assert (f / "pretrain" / "ensemble.msgpack").read_bytes() == b"ENSEMBLE"
+    assert os.stat(f / "pretrain" / "ensemble.msgpack").st_mtime == os.stat(f / "pretrain" / "done.json").st_mtime
+    assert "hopper-medium: finished pretraining rebuilt from" in proc.stdout
+    assert not (runs / "walker2d-medium").exists()  # no record: nothing made up
 
 
 def test_a_finished_stage_without_any_record_is_reported(tmp_path):

@@ -34,6 +34,21 @@ mkdir -p "$out" "$runs"
 for f in "$carry"/runs.tgz "$carry"/ckpt-*.tgz; do
   [ -e "$f" ] && tar -C "$runs" --skip-old-files -xzf "$f" && echo "[table1] unpacked $f"
 done
+# A task with no folder at all (a fresh clone has no .runs/) but a record of its finished
+# pretraining (experiments/results/<lease>/<task>/: config.json, dataset.json, pretrain_done.json,
+# ensemble.msgpack) gets that stage's folder rebuilt from the record: stage.json carries done.json's
+# fingerprint, so the run skips the stage when this machine's regenerated dataset matches the
+# record's (same file statistics) and stops with a one-line error otherwise.
+for t in "${tasks[@]}"; do
+  f="$runs/$t/paper"; rec=$(ls -d experiments/results/*/"$t" 2>/dev/null | while read -r r; do
+    [ -e "$r/pretrain_done.json" ] && [ -e "$r/ensemble.msgpack" ] && echo "$r"; done | tail -n 1)
+  [ ! -e "$f" ] && [ -n "$rec" ] || continue
+  mkdir -p "$f/pretrain" && cp "$rec/config.json" "$rec/dataset.json" "$f/" \
+    && cp "$rec/pretrain_done.json" "$f/pretrain/done.json" \
+    && { [ ! -e "$rec/pretrain_devices.json" ] || cp "$rec/pretrain_devices.json" "$f/pretrain/devices.json"; } \
+    && grep -o -m 1 '"fingerprint": *"[0-9a-f]*"' "$f/pretrain/done.json" | sed 's/.*/{&}/' > "$f/pretrain/stage.json" \
+    && echo "[table1] $t: finished pretraining rebuilt from $rec"
+done
 # A finished pretraining stage may travel without its ensemble (3.5-5.8 MB) when the checkout holds
 # it as a record (experiments/results/<lease>/<task>/ensemble.msgpack): it goes back where the
 # run looks for it, its mtime set to done.json's, so the fine-tuning stage's fingerprint (which
