@@ -4,6 +4,8 @@ The physics pytree carries each environment's full ``mjSTATE_INTEGRATION`` row (
 qvel, qacc_warmstart, ctrl, ...) in float64, stored as its raw bits (uint32 pairs) so that JAX
 without x64 transports it untouched: trajectories are bit-for-bit gymnasium's. Rewards and
 terminations are evaluated on the host in float64 with gymnasium's formulas (`EnvSpec`).
+`step` is one callback; `step_begin` / `step_end` split it in two around device work (the
+physics runs on a worker thread in between).
 """
 
 from __future__ import annotations
