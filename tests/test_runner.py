@@ -59,7 +59,17 @@ def test_ctrl_c_checkpoints_the_last_finished_epoch_and_resume_matches(tmp_path)
     assert [r["epoch"] for r in rows] == [1, 2, 3, 4, 5]
 
 
-def test_ctrl_c_during_a_checkpoint_write_stops_at_that_whole_checkpoint(tmp_path, monkeypatch):
+@pytest.fixture
+def python_sigint():
+    """Python's own SIGINT handler during the test, whatever an earlier test or library in this
+    process left installed (twice, in whole-suite runs from a cold compile cache, the SIGINT
+    below raised no KeyboardInterrupt at all: the cause was not found)."""
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    yield
+    signal.signal(signal.SIGINT, previous)
+
+
+def test_ctrl_c_during_a_checkpoint_write_stops_at_that_whole_checkpoint(tmp_path, monkeypatch, python_sigint):
     """A real SIGINT delivered while epoch 2's checkpoint is being written: the write completes,
     the run stops with the one-line message naming it, and resuming matches an uninterrupted run."""
     full, _ = runner.run(_toy_loop(tmp_path / "a", 5), _init())
