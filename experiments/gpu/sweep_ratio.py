@@ -1,9 +1,10 @@
 """The fine-tuning benchmark's sweep / one-run ratio in one process: seconds per epoch (1000 env
-steps, 1000 updates, 10 evaluation episodes per run) for each run count and each evaluation
-site of `--eval-on` ("collect": in the collection scan; "train": in the training scan, the
-physics on the host beside the updates; "host": the host CPU beside the epoch); each row's
-ratio is to the first run count's epoch with the same site. Hopper unless `--env` says, C
-MuJoCo backend, full sizes (a fresh agent, a random 1M-transition dataset).
+steps, 1000 updates, 10 evaluation episodes per run unless `--eval-episodes` says) for each
+run count and each evaluation site of `--eval-on` ("collect": in the collection scan;
+"train": in the training scan, the physics on the host beside the updates; "host": the host
+CPU beside the epoch); each row's ratio is to the first run count's epoch with the same site.
+Hopper unless `--env` says, C MuJoCo backend, full sizes (a fresh agent, a random
+1M-transition dataset).
 
     source experiments/gpu/setup.sh
     python3 experiments/gpu/sweep_ratio.py OUT.jsonl [--runs 1 16] [--eval-on collect train]
@@ -31,9 +32,10 @@ def main():
     p.add_argument("--env-steps", type=int, default=1000)
     p.add_argument("--updates", type=int, default=1000)
     p.add_argument("--size", type=int, default=1_000_000)
+    p.add_argument("--eval-episodes", type=int, default=F.LoopConfig.eval_episodes)
     p.add_argument("--env", default="hopper", choices=("hopper", "walker2d", "halfcheetah"))
     args = p.parse_args()
-    loop = F.LoopConfig(env_steps=args.env_steps, updates=args.updates)
+    loop = F.LoopConfig(env_steps=args.env_steps, updates=args.updates, eval_episodes=args.eval_episodes)
     epoch_s = {}
     for r in args.runs:
         env, spec, offline, states, hps = bench.finetune_inputs(r, loop, env_name=args.env, size=args.size)
@@ -49,8 +51,9 @@ def main():
                 secs, _ = bench.time_fn(lambda fn=fn: fn(states, hps, offline, 1, keys), args.repeats)
             epoch_s.setdefault(site, secs)
             row = {"bench": "sweep_ratio", "runs": r, "eval_site": site, "epoch_s": secs,
-                   "ratio_to_first": secs / epoch_s[site], "env": args.env, "env_steps": loop.env_steps,
-                   "updates": loop.updates, **bench.device_info()}
+                   "ratio_to_first": secs / epoch_s[site], "env": args.env,
+                   "eval_episodes": loop.eval_episodes, "env_steps": loop.env_steps, "updates": loop.updates,
+                   **bench.device_info()}
             with open(args.out, "a") as f:
                 f.write(json.dumps(row) + "\n")
             print(json.dumps(row), flush=True)
