@@ -17,8 +17,9 @@ $(STAMP): pyproject.toml
 
 install: $(STAMP)
 
+# one pytest worker per core, at most 4 (each holds ~4 GB of compiled programs); ARGS="-n 0" runs serially
 test: $(STAMP)
-	$(BIN)/python -m pytest $(ARGS)
+	$(BIN)/python -m pytest -n auto --maxprocesses 4 $(ARGS)
 
 run: $(STAMP)
 	$(BIN)/python -m upq_jax run --task $(TASK) --preset $(PRESET) $(ARGS)
