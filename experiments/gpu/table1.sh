@@ -39,9 +39,16 @@ done
 # ensemble.msgpack) gets that stage's folder rebuilt from the record: stage.json carries done.json's
 # fingerprint, so the run skips the stage when this machine's regenerated dataset matches the
 # record's (same file statistics) and stops with a one-line error otherwise.
+record() {  # the last record folder of task $1, in listing order, holding every file named after it
+  local t=$1 r f ok last=; shift
+  for r in experiments/results/*/"$t"; do
+    ok=1; for f in "$@"; do [ -e "$r/$f" ] || ok=; done
+    [ -n "$ok" ] && last=$r
+  done
+  echo "$last"
+}
 for t in "${tasks[@]}"; do
-  f="$runs/$t/paper"; rec=$(ls -d experiments/results/*/"$t" 2>/dev/null | while read -r r; do
-    [ -e "$r/pretrain_done.json" ] && [ -e "$r/ensemble.msgpack" ] && echo "$r"; done | tail -n 1)
+  f="$runs/$t/paper"; rec=$(record "$t" pretrain_done.json ensemble.msgpack)
   [ ! -e "$f" ] && [ -n "$rec" ] || continue
   mkdir -p "$f/pretrain" && cp "$rec/config.json" "$rec/dataset.json" "$f/" \
     && cp "$rec/pretrain_done.json" "$f/pretrain/done.json" \
@@ -56,9 +63,9 @@ done
 for t in "${tasks[@]}"; do
   p="$runs/$t/paper/pretrain"
   [ -e "$p/done.json" ] && [ ! -e "$p/ensemble.msgpack" ] || continue
-  e=$(ls experiments/results/*/"$t"/ensemble.msgpack 2>/dev/null | tail -n 1)
+  e=$(record "$t" ensemble.msgpack)
   if [ -n "$e" ]; then
-    cp "$e" "$p/ensemble.msgpack" && touch -r "$p/done.json" "$p/ensemble.msgpack" && echo "[table1] $t: ensemble from $e"
+    e="$e/ensemble.msgpack"; cp "$e" "$p/ensemble.msgpack" && touch -r "$p/done.json" "$p/ensemble.msgpack" && echo "[table1] $t: ensemble from $e"
   else
     echo "[table1] $t: pretraining is done but its ensemble.msgpack is missing and no record holds one" >&2
   fi
