@@ -56,7 +56,7 @@ def main():
         for n in args.batches:
             ms, threads = host_step_ms(backend, n, args.steps, args.repeats)
             row = {"bench": "physics_bound", "env": name, "batch": n, "threads": threads,
-                   "ms_per_step": ms, "s_per_1000_steps": ms, **bench.device_info()}
+                   "ms_per_step": ms, **bench.device_info()}
             with open(args.out, "a") as f:
                 f.write(json.dumps(row) + "\n")
             print(json.dumps(row), flush=True)
