@@ -23,7 +23,7 @@ from upq_jax import pipeline as P
 from upq_jax.checkpoint import write_atomic
 from upq_jax.envs import TASKS
 from upq_jax.paper import METHODS, paper_value
-from upq_jax.plots import plot_panels
+from upq_jax.pipeline.plots import plot_panels
 
 
 def collect(results: Path, preset: str, tasks: list[str], device: str | None = None) -> tuple[list[dict], dict]:

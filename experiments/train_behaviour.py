@@ -6,7 +6,7 @@ E parallel envs; actor snapshots along the way. Afterwards, per environment:
             ~1/3 of expert), from the seed that got there first;
   replay  = that seed's snapshots from the start up to the medium point (the medium-replay recipe);
   expert  = the best-evaluated snapshot of any seed (re-evaluated on more episodes).
-Policies are written with `upq_jax.policies.save_policy` into --out (default: the package's
+Policies are written with `upq_jax.data.policies.save_policy` into --out (default: the package's
 policy folder) and a log (JSON lines) of every evaluation next to them.
 
     python experiments/train_behaviour.py --env hopper --minutes 8
@@ -28,11 +28,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from upq_jax import density, pytree, sac
-from upq_jax import finetune as F
+from upq_jax import pytree
+from upq_jax.agents import sac
 from upq_jax.envs import ENV_NAMES, make_env, normalized_score
-from upq_jax.evaluate import many_episode_returns
 from upq_jax.networks import AgentSpec
+from upq_jax.replay import density
+from upq_jax.training import finetune as F
+from upq_jax.training.evaluate import many_episode_returns
 from upq_jax.types import Transition
 
 
@@ -98,7 +100,7 @@ def train(env_name: str, args) -> dict:
 
 
 def save_running_best(args, env_name, spec, actor, steps, ret, seed) -> None:
-    from upq_jax.policies import policy_dir, save_policy
+    from upq_jax.data.policies import policy_dir, save_policy
 
     save_policy((args.out or policy_dir()) / "running", env_name, "expert", spec, actor,
                 {"env_steps": int(steps), "eval_return": float(ret), "eval_episodes": args.eval_episodes,
@@ -125,7 +127,7 @@ def select_expert(snaps: list, by_snapshot: list[dict], args, ev_more) -> tuple[
 
 
 def select_and_save(res: dict, args, out: Path) -> dict:
-    from upq_jax.policies import save_policy
+    from upq_jax.data.policies import save_policy
 
     env_name, spec, log, snaps = res["env"], res["spec"], res["log"], res["snapshots"]
     ev_more = evaluate_fn(make_env(env_name, "mujoco", nthread=args.nthread), spec, args.final_episodes)
@@ -200,7 +202,7 @@ def main():
     p.add_argument("--out", type=Path, default=None, help="policy folder (default: the package's)")
     p.add_argument("--log", type=Path, default=None, help="JSON-lines log of every evaluation")
     args = p.parse_args()
-    from upq_jax.policies import policy_dir
+    from upq_jax.data.policies import policy_dir
 
     out = args.out or policy_dir()
     res = train(args.env, args)

@@ -7,7 +7,8 @@ import numpy as np
 import pytest
 from scipy.special import logsumexp
 
-from upq_jax import cql, pytree
+from upq_jax import pytree
+from upq_jax.agents import cql
 from upq_jax.bench import random_batch
 from upq_jax.networks import AgentSpec
 from upq_jax.types import Transition
@@ -103,9 +104,9 @@ def test_cql_gap_opens_on_good_policy_data():
 def test_pretrain_eval_in_one_batch_equals_each_policy_alone():
     """The (N + 1) E evaluation episodes step in one env batch; each agent's and the ensemble's
     returns equal those of rolling each deterministic policy out on its own."""
-    from upq_jax import pretrain
     from upq_jax.envs import make_env
-    from upq_jax.evaluate import episode_returns
+    from upq_jax.training import pretrain
+    from upq_jax.training.evaluate import episode_returns
 
     env = make_env("hopper", "mujoco", max_episode_steps=40)
     spec = AgentSpec(env.obs_dim, env.action_dim, (32, 32))

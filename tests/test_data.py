@@ -16,7 +16,7 @@ from upq_jax.data import (
     DatasetError,
     d4rl_filename,
     default_paths,
-    episode_returns,
+    episode_returns_from_rows,
     read_d4rl,
     read_minari,
     resolve_dataset,
@@ -113,8 +113,8 @@ def test_next_observations_derived(tmp_path):
 
 def test_episode_returns():
     r = np.arange(8, dtype=np.float32)
-    np.testing.assert_allclose(episode_returns(r, TERMINALS, TIMEOUTS), [3, 7, 18])
-    np.testing.assert_allclose(episode_returns(r[:5], TERMINALS[:5], TIMEOUTS[:5]), [3, 7])
+    np.testing.assert_allclose(episode_returns_from_rows(r, TERMINALS, TIMEOUTS), [3, 7, 18])
+    np.testing.assert_allclose(episode_returns_from_rows(r[:5], TERMINALS[:5], TIMEOUTS[:5]), [3, 7])
 
 
 def _corrupt(arrays, key, fn):

@@ -3,7 +3,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from upq_jax import density
+from upq_jax.replay import density
 from upq_jax.types import Transition
 
 

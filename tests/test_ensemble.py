@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from upq_jax import distributions as D
-from upq_jax import ensemble as E
+from upq_jax.agents import ensemble as E
 from upq_jax.networks import AgentSpec
 
 

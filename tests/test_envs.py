@@ -358,7 +358,7 @@ def test_make_env():
 
 
 def test_bench_envs_smoke():
-    from upq_jax.envs.bench import bench_envs
+    from upq_jax.bench.env import bench_envs
 
     rows = bench_envs(("hopper",), ("mujoco",), batch_sizes=(1, 4), steps=5, gymnasium_batch_sizes=(1,))
     assert [(r["backend"], r["batch"]) for r in rows] == [("mujoco", 1), ("mujoco", 4), ("gymnasium", 1)]

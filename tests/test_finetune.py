@@ -8,12 +8,15 @@ import numpy as np
 import pytest
 from npref import arrays
 
-from upq_jax import density, pytree, runner, upq
-from upq_jax import finetune as F
+from upq_jax import pytree
+from upq_jax.agents import upq
 from upq_jax.checkpoint import Checkpointer
 from upq_jax.envs import make_env
 from upq_jax.envs.mujoco_backend import rows_to_f64
 from upq_jax.networks import AgentSpec
+from upq_jax.replay import density
+from upq_jax.training import finetune as F
+from upq_jax.training import runner
 from upq_jax.types import Transition
 
 ENV = make_env("hopper", "mujoco")

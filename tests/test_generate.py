@@ -1,4 +1,4 @@
-"""upq_jax.generate / upq_jax.policies: D4RL-style datasets from behaviour-policy files (CPU)."""
+"""upq_jax.data.generate / upq_jax.data.policies: D4RL-style datasets from behaviour-policy files (CPU)."""
 
 from __future__ import annotations
 
@@ -10,22 +10,16 @@ import numpy as np
 import pytest
 
 from upq_jax import pytree
-from upq_jax.data import d4rl_filename, read_d4rl, to_transitions, write_d4rl
-from upq_jax.distributions import tanh_gaussian_log_prob
-from upq_jax.envs import make_env
-from upq_jax.envs.spec import SPECS
-from upq_jax.generate import (
-    bench_generate,
+from upq_jax.bench import bench_generate
+from upq_jax.data import d4rl_filename, describe, read_d4rl, to_transitions, write_d4rl
+from upq_jax.data.generate import (
     build_dataset,
     cache_mismatch,
     default_num_envs,
-    default_size,
-    describe,
     effective_num_envs,
     replay_boundaries,
 )
-from upq_jax.networks import AgentSpec
-from upq_jax.policies import (
+from upq_jax.data.policies import (
     POLICY_DIR_ENV,
     PolicyNotFoundError,
     file_sha256,
@@ -33,6 +27,10 @@ from upq_jax.policies import (
     policy_path,
     save_policy,
 )
+from upq_jax.distributions import tanh_gaussian_log_prob
+from upq_jax.envs import dataset_size, make_env
+from upq_jax.envs.spec import SPECS
+from upq_jax.networks import AgentSpec
 
 HIDDEN = (16, 16)
 SNAPSHOT_STEPS, FINAL_STEPS = [0, 100, 300], 600
@@ -270,8 +268,8 @@ def test_replay_boundaries():
     assert replay_boundaries([0, 100, 300], 600, 1200).tolist() == [0, 200, 600, 1200]
     # the lead's script takes the last snapshot at the medium point: it generates nothing
     assert replay_boundaries([0, 10, 20], 20, 100).tolist() == [0, 50, 100, 100]
-    assert default_size("hopper", "medium-replay") == 402_000
-    assert default_size("walker2d", "medium-expert") == 2_000_000
+    assert dataset_size("hopper", "medium-replay") == 402_000
+    assert dataset_size("walker2d", "medium-expert") == 2_000_000
     assert default_num_envs(1_000_000) == 1000 and default_num_envs(202_000) == 202
     assert default_num_envs(500) == 1
     assert effective_num_envs(10, 8) == 5 and effective_num_envs(2500, 3) == 3

@@ -11,8 +11,10 @@ import numpy as np
 import pytest
 
 from upq_jax import cli
-from upq_jax import pretrain as P
 from upq_jax.data import write_d4rl
+from upq_jax.pipeline import folder as results_folder
+from upq_jax.pipeline import placement
+from upq_jax.training import pretrain as P
 
 
 @pytest.fixture(scope="module")
@@ -126,7 +128,7 @@ def test_interrupted_pretrain_resumes_to_same_parameters(tmp_path, hopper_file, 
 def test_interrupted_finetune_resumes_to_same_metrics(tmp_path, hopper_file, monkeypatch, capsys, how):
     """Evaluations ride in the next epoch's collection; a run cut during epoch 3 and resumed
     writes the same metrics rows (returns included) as an uninterrupted one."""
-    from upq_jax import finetune as F
+    from upq_jax.training import finetune as F
 
     base = ["finetune", "--task", "hopper-medium", "--preset", "test", "--data.dataset", str(hopper_file),
             "--no-progress", "--finetune.epochs", "4", "--finetune.ckpt-every", "1" if how == "kill" else "10"]
@@ -268,7 +270,7 @@ def test_eval_site_choices(monkeypatch):
     assert P_.eval_site(cfg) == "collect"  # auto on a CPU-only machine
     assert P_.eval_site(dataclasses.replace(cfg, eval_on="host")) == "host"
     assert P_.eval_site(dataclasses.replace(cfg, seeds=16 // len(cfg.betas))) == "collect"  # 16 runs, CPU only
-    monkeypatch.setattr(P_.jax, "default_backend", lambda: "gpu")
+    monkeypatch.setattr(placement.jax, "default_backend", lambda: "gpu")
     assert P_.eval_site(cfg) == "collect"  # fine-tuning's auto beside an accelerator: the collection scan
     cfg = dataclasses.replace(cfg, seeds=P_.TRAIN_EVAL_MIN_RUNS // len(cfg.betas))
     assert P_.eval_site(cfg) == "train"  # ... and the training scan for a 16-run sweep
@@ -282,7 +284,7 @@ def test_eval_site_choices(monkeypatch):
     def no_cpu(*a):
         raise RuntimeError("Unknown backend: 'cpu' requested")
 
-    monkeypatch.setattr(P_.jax, "devices", no_cpu)
+    monkeypatch.setattr(placement.jax, "devices", no_cpu)
     assert P_.eval_site(cfg) == "train"
     with pytest.raises(ValueError, match="needs JAX's cpu platform"):
         P_.eval_site(dataclasses.replace(cfg, eval_on="host"))
@@ -344,7 +346,6 @@ def test_summary_of_a_folder_with_pretraining_only(tmp_path):
 def test_stage_devices_line_from_the_stage_records(tmp_path):
     """The summary's device line: from devices.json (merged, with epoch ranges when a stage moved),
     from an old fine-tuning done.json's "device" where devices.json predates the folder."""
-    from upq_jax import pipeline as P_
 
     out = tmp_path / "f"
     for stage in ("pretrain", "finetune"):
@@ -355,14 +356,14 @@ def test_stage_devices_line_from_the_stage_records(tmp_path):
         [{"device": d, "first_epoch": e} for d, e in devs]))
     write("pretrain", [("H200", 1), ("H200", 375)])
     write("finetune", [("H200", 1), ("H200", 152)])
-    assert P_._stage_devices(out) == "H200"
+    assert results_folder.stage_devices(out) == "H200"
     write("pretrain", [("H200", 1), ("H100", 387), ("H100", 922)])
-    assert P_._stage_devices(out) == "fine-tuning: H200; pretraining: H200 (epochs 1-386), H100 (387-1000)"
+    assert results_folder.stage_devices(out) == "fine-tuning: H200; pretraining: H200 (epochs 1-386), H100 (387-1000)"
     (out / "finetune" / "devices.json").unlink()  # fine-tuned before devices.json existed
     (out / "finetune" / "done.json").write_text(json.dumps({"device": "H100"}))
-    assert P_._stage_devices(out) == "fine-tuning: H100; pretraining: H200 (epochs 1-386), H100 (387-1000)"
+    assert results_folder.stage_devices(out) == "fine-tuning: H100; pretraining: H200 (epochs 1-386), H100 (387-1000)"
     (out / "finetune" / "done.json").write_text("{}")  # no record at all: pretraining alone is named
-    assert P_._stage_devices(out) == "pretraining: H200 (epochs 1-386), H100 (387-1000)"
+    assert results_folder.stage_devices(out) == "pretraining: H200 (epochs 1-386), H100 (387-1000)"
 
 
 def test_generated_datasets_of_other_settings_get_their_own_folders(tmp_path, monkeypatch, hopper_file):
@@ -371,8 +372,8 @@ def test_generated_datasets_of_other_settings_get_their_own_folders(tmp_path, mo
     from pathlib import Path
 
     from upq_jax import config as C
-    from upq_jax import generate
     from upq_jax import pipeline as P_
+    from upq_jax.pipeline import datasets as generate
 
     monkeypatch.setenv("UPQ_JAX_DATA_DIR", str(tmp_path / "cache"))
     monkeypatch.setenv("D4RL_DATASET_DIR", str(tmp_path / "no-d4rl"))

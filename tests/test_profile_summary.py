@@ -1,11 +1,11 @@
-"""experiments/gpu/kernel_profile.py's trace summary: device kernels summed per name, busiest stream."""
+"""experiments/benchmarks/kernel_profile.py's trace summary: device kernels summed per name, busiest stream."""
 
 import gzip
 import json
 
 from scripts import load_script
 
-profile_gpu = load_script("experiments/gpu/kernel_profile.py", "profile_gpu")
+profile_gpu = load_script("experiments/benchmarks/kernel_profile.py", "profile_gpu")
 
 
 def test_summary_sums_device_kernels_per_name_and_takes_the_busiest_stream(tmp_path):

@@ -10,8 +10,8 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from upq_jax import runner
 from upq_jax.checkpoint import Checkpointer, MetricsFile, load_params, read_jsonl, save_params, write_atomic
+from upq_jax.training import runner
 
 
 def _toy_loop(tmp_path, n_epochs, poison_at=None, interrupt_at=None, ckpt_every=1):

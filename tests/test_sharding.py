@@ -11,7 +11,7 @@ SCRIPT = textwrap.dedent('''
     import test_finetune as T
     from npref import arrays
     from upq_jax import pytree
-    from upq_jax.sharding import runs_mesh
+    from upq_jax.training.sharding import runs_mesh
     betas = [0.1, 0.01, 0.001, 0.0]
     keys = jax.random.split(jax.random.key(1), 4)
     hps = pytree.stack([T.hp(b) for b in betas])

@@ -7,7 +7,7 @@ import sys
 import pytest
 from scripts import ROOT
 
-from upq_jax.policies import load_policy
+from upq_jax.data.policies import load_policy
 
 TINY = ["--env", "hopper", "--minutes", "5", "--max-env-steps", "240", "--seeds", "2", "--num-envs", "2",
         "--env-steps", "20", "--updates", "5", "--batch", "16", "--hidden", "8", "8", "--capacity", "500",

@@ -6,7 +6,8 @@ import npref
 import numpy as np
 import pytest
 
-from upq_jax import pytree, upq
+from upq_jax import pytree
+from upq_jax.agents import upq
 from upq_jax.bench import random_batch
 from upq_jax.networks import AgentSpec
 

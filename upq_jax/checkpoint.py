@@ -141,8 +141,7 @@ class MetricsFile:
 
     Only the last `tail` rows are serialised again (an epoch loop changes nothing older: it
     appends a row and may merge an evaluation into the one before), so a write costs the
-    same JSON work at row 1000 as at row 1 (serialising all of 1000 pretraining rows took 26 ms
-    per epoch on the CPU machine).
+    same JSON work at row 1000 as at row 1.
     """
 
     def __init__(self, path: str | os.PathLike, tail: int = 3):

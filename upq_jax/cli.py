@@ -98,7 +98,7 @@ class DataArgs:
     """all 12 paper tasks (and the expert datasets they need)"""
     size: int | None = None
     """transitions per generated dataset (default: D4RL's sizes)"""
-    backend: C.Backend = "mujoco"
+    backend: C.Backend = C.DEFAULT_BACKEND
     seed: int = 0
     json_out: Path | None = None
     """also write the statistics as JSON here"""
@@ -178,7 +178,10 @@ def main(argv: list[str] | None = None) -> int:
     if cmd not in COMMANDS:
         print(f"error: unknown command {cmd!r}; valid commands: {', '.join(COMMANDS)}", file=sys.stderr)
         return 2
-    from upq_jax.runner import Interrupted, TrainingDiverged
+    from upq_jax.compile_cache import enable_compilation_cache
+    from upq_jax.training.runner import Interrupted, TrainingDiverged
+
+    enable_compilation_cache()
 
     handlers = {"tasks": _tasks, "data": _data, "bench": _bench}
     try:

@@ -13,6 +13,8 @@ import json
 from pathlib import Path
 from typing import Literal
 
+from upq_jax.envs.core import DEFAULT_BACKEND
+
 Backend = Literal["mjx", "mujoco"]
 Sampling = Literal["balanced", "uniform", "symmetric"]
 PRESETS = ("paper", "quick", "test")
@@ -26,7 +28,7 @@ class DataConfig:
     """an HDF5 file in D4RL layout; default: D4RL folder, Minari, then the generated cache"""
     size: int | None = None
     """transitions to generate when no dataset exists (default: D4RL's size for the task)"""
-    backend: Backend = "mujoco"
+    backend: Backend = DEFAULT_BACKEND
     """environment backend for generation (C MuJoCo: exact, and fastest on the CPU cores it threads over)"""
     seed: int = 0
 
@@ -57,7 +59,7 @@ class PretrainConfig:
     beside an accelerator and device otherwise. Either way an evaluation's returns are written
     into its epoch's row when the next epoch ends"""
     ckpt_every: int = 50
-    backend: Backend = "mujoco"
+    backend: Backend = DEFAULT_BACKEND
     """environment backend for evaluation"""
     seed: int = 0
 
@@ -97,7 +99,7 @@ class FinetuneConfig:
     accelerator trains (mujoco backend only); "auto" is train for sweeps of 16+ runs beside an
     accelerator with the mujoco backend, else collect (see `pipeline.eval_site`)"""
     ckpt_every: int = 10
-    backend: Backend = "mujoco"
+    backend: Backend = DEFAULT_BACKEND
     """environment backend for collection and evaluation"""
     seed: int = 0
 

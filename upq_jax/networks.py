@@ -1,7 +1,7 @@
 """Flax modules: an MLP torso, the tanh-Gaussian actor head and the twin-Q critic.
 
 Parameters of an ensemble are these modules' parameters stacked on a leading member axis
-(see `upq_jax.ensemble.init_members` / `apply_members`).
+(see `upq_jax.agents.ensemble.init_members` / `apply_members`).
 """
 
 from __future__ import annotations
@@ -33,8 +33,8 @@ class BiasInMatmulDense(nn.Module):
     The bias rides in the matmul as one more input row, so no separate pass over the
     ``[..., features]`` output adds it, and its gradient comes out of the weight-gradient
     matmul instead of a reduction over the rows. Worth it only for a narrow input with many
-    rows (the critic's first layer on CQL's conservative rows: the 4-agent CQL epoch 1.083 x
-    faster on an H100, neutral on a 2-core CPU); the function is nn.Dense's,
+    rows (the critic's first layer on CQL's conservative rows; docs/performance.md); the
+    function is nn.Dense's,
     except that where matmuls run in TF32 (JAX's GPU default) the bias is rounded to TF32 like
     the kernel, instead of being added in float32.
     """
@@ -92,9 +92,8 @@ class TwinCritic(nn.Module):
     `copy_input` gives each head its own copy of the input (``[2, ..., O + A]``) instead of
     sharing it. With a shared input XLA merges the heads' first layers into one 2 x wider
     matmul and then transposes its [..., 2, H] output to [2, ..., H] (and back in the backward
-    pass): cheap and faster for a batch of 256 rows, but for CQL's (1 + 3K) B rows the copy
-    made an update 1.31 x faster on a 2-core CPU (`experiments/results/cpu/cql_layout.jsonl`),
-    while the UPQ update of 16 runs (batch 256) was 5-14% slower with it. With the copy, the
+    pass): cheap for a batch of 256 rows, but for CQL's (1 + 3K) B rows the copy is faster
+    (docs/performance.md has the measurements). With the copy, the
     first layer also carries its bias in the matmul (`BiasInMatmulDense`). The parameters
     are the same either way.
     """

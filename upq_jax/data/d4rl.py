@@ -16,7 +16,9 @@ from typing import Any
 import h5py
 import numpy as np
 
-from upq_jax.data.dataset import DatasetError
+from upq_jax.data.dataset import DatasetError, episode_returns_from_rows, return_stats
+from upq_jax.envs import parse_task
+from upq_jax.version import __version__
 
 REQUIRED_KEYS = ("observations", "actions", "rewards", "terminals", "timeouts")
 FLOAT_KEYS = ("observations", "actions", "rewards", "next_observations")
@@ -206,8 +208,6 @@ def write_d4rl(
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
-        from upq_jax import __version__
-
         with h5py.File(tmp, "w") as f:
             for key, a in checked.items():
                 f.create_dataset(key, data=a)
@@ -235,3 +235,30 @@ def write_d4rl(
         finally:
             os.close(fd)
     return path
+
+
+def describe(path: str | os.PathLike) -> dict[str, Any]:
+    """Statistics of a D4RL-layout file: transitions, episodes, returns and normalised scores."""
+    rows, meta = read_d4rl(path, infos=False)
+    env_name, kind = meta.get("env_name"), meta.get("kind")
+    if not env_name:
+        try:
+            env_name, kind = parse_task(Path(path).name.removesuffix(".hdf5"))
+        except ValueError:
+            env_name = None
+    stats = return_stats(env_name, rows)
+    returns = episode_returns_from_rows(rows["rewards"], rows["terminals"], rows["timeouts"])
+    out: dict[str, Any] = {
+        "path": os.fspath(path),
+        "env_name": env_name,
+        "kind": kind,
+        "transitions": int(len(rows["rewards"])),
+        "episodes": stats.pop("n_episodes"),
+        "terminals": int(rows["terminals"].sum()),
+        "timeouts": int(rows["timeouts"].sum()),
+        **stats,
+        "return_min": float(returns.min()),
+        "return_max": float(returns.max()),
+    }
+    out["metadata"] = {k: v for k, v in meta.items() if isinstance(v, str | int | float | bool)}
+    return out

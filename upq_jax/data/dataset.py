@@ -10,6 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from upq_jax.envs import REF_SCORES, normalized_score
 from upq_jax.types import Transition
 
 
@@ -44,7 +45,7 @@ def sample(dataset: Dataset, key: jax.Array, batch_size: int) -> Transition:
     return jax.tree.map(lambda x: x[idx], dataset.transitions)
 
 
-def episode_returns(rewards: np.ndarray, terminals: np.ndarray, timeouts: np.ndarray) -> np.ndarray:
+def episode_returns_from_rows(rewards: np.ndarray, terminals: np.ndarray, timeouts: np.ndarray) -> np.ndarray:
     """Returns [E] of the raw D4RL rows [N]; an episode ends at a terminal, a time-out or the end.
 
     A trailing run of rows with neither flag (data cut mid-episode) counts as one episode.
@@ -63,9 +64,7 @@ def episode_returns(rewards: np.ndarray, terminals: np.ndarray, timeouts: np.nda
 def return_stats(env_name: str | None, rows: dict[str, np.ndarray]) -> dict[str, Any]:
     """Episode statistics of raw D4RL rows: n_episodes, return mean/std, and the D4RL normalised
     score mean/std (None for an environment without reference scores)."""
-    from upq_jax.envs import REF_SCORES, normalized_score
-
-    returns = episode_returns(rows["rewards"], rows["terminals"], rows["timeouts"])
+    returns = episode_returns_from_rows(rows["rewards"], rows["terminals"], rows["timeouts"])
     scores = np.asarray(normalized_score(env_name, returns)) if env_name in REF_SCORES else None
     return {
         "n_episodes": len(returns),

@@ -12,6 +12,7 @@ import numpy as np
 from upq_jax.data import minari
 from upq_jax.data.d4rl import d4rl_filename, read_d4rl, to_transitions
 from upq_jax.data.dataset import Dataset, DatasetError, DatasetInfo, return_stats
+from upq_jax.envs import env_dims, parse_task
 
 
 def default_paths() -> dict[str, Path]:
@@ -30,12 +31,6 @@ def default_paths() -> dict[str, Path]:
     }
 
 
-def _env_dims(env_name: str) -> tuple[int, int]:
-    from upq_jax.envs import make_env
-
-    env = make_env(env_name, "mujoco")
-    return env.obs_dim, env.action_dim
-
 
 def _summarise(
     task: str,
@@ -46,8 +41,6 @@ def _summarise(
     log: Callable[[str], Any],
 ) -> tuple[Dataset, DatasetInfo]:
     """Checked raw rows -> (Dataset, DatasetInfo), logging the source and a summary."""
-    from upq_jax.envs import parse_task
-
     env_name, kind = parse_task(task)
     transitions = to_transitions(rows, path)
     info = DatasetInfo(
@@ -93,12 +86,10 @@ def resolve_dataset(
     (its replacement is written whole, then renamed over it), or without `generate_fn` refused.
     Unknown tasks raise parse_task's ValueError; bad or missing data a DatasetError.
     """
-    from upq_jax.envs import parse_task
-
     env_name, kind = parse_task(task)
     if kind is None:
         raise ValueError(f"task {task!r} names no dataset kind, e.g. '{env_name}-medium'")
-    dims = dims or _env_dims(env_name)
+    dims = dims or env_dims(env_name)
     defaults = default_paths()
     name = d4rl_filename(env_name, kind)
     if dataset_path is not None:

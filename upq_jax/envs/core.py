@@ -14,6 +14,8 @@ from upq_jax.envs.registry import parse_task
 from upq_jax.types import Transition
 
 BACKENDS = ("mjx", "mujoco")
+DEFAULT_BACKEND = "mujoco"
+"""C MuJoCo: bit-exact with gymnasium, and the fastest at the batch sizes the pipeline steps"""
 
 
 @struct.dataclass
@@ -192,7 +194,7 @@ def _make(env_name: str, backend: str, max_episode_steps: int, options: tuple) -
     )
 
 
-def make_env(name: str, backend: str = "mjx", *, max_episode_steps: int = 1000, **options) -> Env:
+def make_env(name: str, backend: str = DEFAULT_BACKEND, *, max_episode_steps: int = 1000, **options) -> Env:
     """name: env or task name (see `parse_task`); backend 'mjx' (options: iterations,
     ls_iterations, dtype, impl 'jax' or 'warp') or 'mujoco' (options: nthread). Equal arguments
     give the same Env object."""

@@ -17,6 +17,14 @@ REF_SCORES = {
     "halfcheetah": (-280.178953, 12135.0),
 }
 
+# (obs_dim, action_dim) of each environment (gym v3's observation and action spaces).
+ENV_DIMS = {"halfcheetah": (17, 6), "hopper": (11, 3), "walker2d": (17, 6)}
+
+# D4RL v2 transition counts: medium-replay is the behaviour SAC's replay buffer up to the step at
+# which the medium policy was taken; medium-expert is medium followed by expert.
+D4RL_SIZES = {"random": 1_000_000, "medium": 1_000_000, "expert": 1_000_000}
+REPLAY_SIZES = {"halfcheetah": 202_000, "hopper": 402_000, "walker2d": 302_000}
+
 _VALID = ENV_NAMES + tuple(f"{e}-{k}" for e in ENV_NAMES for k in DATASET_KINDS)
 
 
@@ -39,3 +47,19 @@ def normalized_score(env_name: str, returns):
     """D4RL score 100 * (R - random) / (expert - random); `returns` float, numpy or jax."""
     lo, hi = REF_SCORES[parse_task(env_name)[0]]
     return 100.0 * (returns - lo) / (hi - lo)
+
+
+def env_dims(name: str) -> tuple[int, int]:
+    """(obs_dim, action_dim) of an environment or task name."""
+    return ENV_DIMS[parse_task(name)[0]]
+
+
+def dataset_size(env_name: str, kind: str) -> int:
+    """D4RL's transition count: 1M (random / medium / expert), medium-replay per environment
+    (202k / 402k / 302k), medium-expert 2M."""
+    env_name = parse_task(env_name)[0]
+    if kind == "medium-expert":
+        return D4RL_SIZES["medium"] + D4RL_SIZES["expert"]
+    if kind == "medium-replay":
+        return REPLAY_SIZES[env_name]
+    return D4RL_SIZES[kind]

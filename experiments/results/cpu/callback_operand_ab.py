@@ -18,9 +18,9 @@ from pathlib import Path
 
 import jax
 import numpy as np
+from upq_jax.envs.bench import _bench_jax, _rollout_fn
 
 from upq_jax.envs import make_env
-from upq_jax.envs.bench import _bench_jax, _rollout_fn
 
 old_src = (Path(sys.argv[1]).read_text() if len(sys.argv) > 1 else
            subprocess.run(["git", "show", "b3563aa:upq_jax/envs/mujoco_backend.py"], capture_output=True,

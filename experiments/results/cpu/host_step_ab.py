@@ -10,9 +10,10 @@ import sys
 import types
 from pathlib import Path
 
+from upq_jax.envs.bench import _bench_jax
+
 from upq_jax.envs import make_env
 from upq_jax.envs import mujoco_backend as MB
-from upq_jax.envs.bench import _bench_jax
 
 old_src = subprocess.run(["git", "show", "e09ef94:upq_jax/envs/mujoco_backend.py"], capture_output=True,
                          text=True, check=True).stdout

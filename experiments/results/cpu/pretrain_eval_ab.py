@@ -8,11 +8,11 @@ import time
 
 import jax
 import jax.numpy as jnp
+from upq_jax.ensemble import deterministic_ensemble_action
+from upq_jax.evaluate import episode_returns, many_episode_returns
 
 from upq_jax import cql, pretrain
-from upq_jax.ensemble import deterministic_ensemble_action
 from upq_jax.envs import make_env
-from upq_jax.evaluate import episode_returns, many_episode_returns
 from upq_jax.networks import AgentSpec
 
 env = make_env("walker2d", "mujoco")

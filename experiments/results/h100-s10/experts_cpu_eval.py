@@ -10,10 +10,10 @@ import json
 import jax
 import jax.numpy as jnp
 import numpy as np
-
-from upq_jax.envs import make_env, normalized_score
 from upq_jax.evaluate import many_episode_returns
 from upq_jax.policies import load_policy
+
+from upq_jax.envs import make_env, normalized_score
 
 D4RL_EXPERT = {"hopper": 3234.3, "walker2d": 4592.3, "halfcheetah": 12135.0}  # REFERENCE.md
 out = {}

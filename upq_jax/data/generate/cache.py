@@ -1,0 +1,86 @@
+"""Whether a generated dataset file still is what the generator would write now (its
+settings and the sha256 of the behaviour policies behind it, read from its metadata)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from upq_jax.data.generate.rollout import effective_num_envs
+from upq_jax.data.policies import PolicyNotFoundError, load_policy
+from upq_jax.envs import D4RL_SIZES, dataset_size, parse_task
+
+KIND_LEVEL = {"random": "random", "medium": "medium", "expert": "expert", "medium-replay": "replay"}
+GENERATOR = "upq_jax"
+
+def read_metadata(path: Path) -> dict[str, Any]:
+    """metadata/* scalars of an HDF5 file (strings decoded), without reading the rows."""
+    out: dict[str, Any] = {}
+    try:
+        with h5py.File(path, "r") as f:
+            group = f.get("metadata")
+            for k, v in (group.items() if isinstance(group, h5py.Group) else ()):
+                if isinstance(v, h5py.Dataset) and v.ndim == 0:
+                    x = v[()]
+                    out[k] = x.decode() if isinstance(x, bytes) else np.asarray(x).item()
+    except OSError:
+        return {}
+    return out
+
+
+def expected_meta(env_name, kind, size, backend, seed, num_envs, policy_dir) -> dict[str, Any]:
+    size = int(size or dataset_size(env_name, kind))
+    _, _, pmeta = load_policy(env_name, KIND_LEVEL[kind], policy_dir)
+    return {
+        "generator": GENERATOR,
+        "env_name": env_name,
+        "kind": kind,
+        "size": size,
+        "seed": int(seed),
+        "backend": backend,
+        "num_envs": effective_num_envs(size, num_envs),
+        "policy_sha256": pmeta["sha256"],
+    }
+
+
+def medium_expert_sha(medium: dict, expert: dict) -> str:
+    """A medium-expert file's policy_sha256, from its parts' metadata (or expected metadata)."""
+    return f"medium:{medium['policy_sha256']};expert:{expert['policy_sha256']}"
+
+
+def cache_mismatch(
+    task: str,
+    path: str | os.PathLike,
+    size: int | None = None,
+    backend: str = "mujoco",
+    seed: int = 0,
+    policy_dir: str | os.PathLike | None = None,
+    num_envs: int | None = None,
+) -> str | None:
+    """Why the generated file `path` no longer is what `build_dataset(task, ...)` with these
+    settings would write from the current behaviour policies, e.g. "seed 0, expected 1" (None
+    when it is, when this generator did not make the file, or when the policies to compare with
+    are missing: the file is then left to the caller)."""
+    env_name, kind = parse_task(task)
+    have = read_metadata(Path(path))
+    if have.get("generator") != GENERATOR:
+        return None
+    try:
+        if kind == "medium-expert":
+            half = size or D4RL_SIZES["medium"]
+            m, x = (expected_meta(env_name, k, half, backend, seed, num_envs, policy_dir)
+                    for k in ("medium", "expert"))
+            want = {"env_name": env_name, "kind": kind, "size": 2 * int(half), "seed": int(seed),
+                    "backend": backend, "policy_sha256": medium_expert_sha(m, x)}
+        else:
+            want = expected_meta(env_name, kind, size, backend, seed, num_envs, policy_dir)
+    except PolicyNotFoundError:
+        return None
+    diff = [f"{k} {have.get(k)!r}, expected {v!r}" for k, v in want.items() if have.get(k) != v]
+    return "; ".join(diff) or None
+
+

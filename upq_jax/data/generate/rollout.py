@@ -1,0 +1,205 @@
+"""The collection engine of dataset generation: E parallel envs (auto-reset) stepping a
+behaviour policy in lock-step inside a jitted `lax.scan` over a chunk of steps, one call per
+chunk, each env's stream stored contiguously (env-major, so episodes are contiguous as in D4RL).
+
+infos/qpos and infos/qvel (float64) are the state behind each observation: with the mujoco
+backend its exact C MuJoCo state, so `Env.reset_to(qpos, qvel)` + `step` re-simulates a row
+bit-for-bit; with mjx its float32 state. infos/action_log_probs is log pi(a|s) of the behaviour
+policy.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+import types
+from collections.abc import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from tqdm.auto import tqdm
+
+from upq_jax.distributions import tanh_gaussian_sample
+
+MAX_ENVS = 1000
+DEFAULT_CHUNK = 50
+
+
+def default_num_envs(size: int) -> int:
+    """min(1000, size // 1000), at least 1: 1000 streams of 1000 steps for a 1M dataset."""
+    return max(1, min(MAX_ENVS, size // 1000))
+
+
+def effective_num_envs(size: int, num_envs: int | None = None) -> int:
+    """The streams actually run: E = num_envs (None: default) gives T = ceil(size / E) steps per
+    stream, then ceil(size / T) streams suffice (no stream is wholly cut away)."""
+    e = max(1, min(int(num_envs or default_num_envs(size)), size))
+    return math.ceil(size / math.ceil(size / e))
+
+
+_FNS: dict[tuple, Callable] = {}
+
+
+def _exact_state(env) -> bool:
+    """The mujoco backend exposes its exact float64 state (`qpos_qvel_f64` on the host)."""
+    return env.backend == "mujoco" and hasattr(env.impl, "qpos_qvel_f64")
+
+
+def _chunk_fn(env, spec, num_envs: int, chunk: int, per_env: bool) -> Callable:
+    """jit((state, params [K, ...], act_key, t0, idx [chunk, E]) -> (state, rows [chunk, E, ...])).
+
+    per_env: actions from snapshot idx[t, e] per env (params gathered per step); otherwise
+    params[0] for every env.
+    """
+    cache_key = (env, spec, num_envs, chunk, per_env)
+    if cache_key in _FNS:
+        return _FNS[cache_key]
+    exact = _exact_state(env)
+
+    def body(carry, xs):
+        state, params, act_key = carry
+        t, idx = xs
+        if exact:  # the C MuJoCo state bits; float64 qpos/qvel are read from them on the host
+            before = {"_state_rows": state.physics.rows}
+        else:
+            qpos, qvel = env.qpos_qvel(state)
+            before = {"infos/qpos": qpos, "infos/qvel": qvel}
+        if per_env:
+            p = jax.tree.map(lambda x: x[idx], params)
+            mu, log_std = jax.vmap(spec.actor_apply)(p, state.obs)
+        else:
+            mu, log_std = spec.actor_apply(jax.tree.map(lambda x: x[0], params), state.obs)
+        key = jax.random.fold_in(act_key, t)
+        action, log_prob = tanh_gaussian_sample(key, mu, jnp.exp(log_std))
+        new_state, tr = env.step(state, action)
+        rows = {
+            "observations": tr.obs,
+            "actions": tr.action,
+            "next_observations": tr.next_obs,
+            "rewards": tr.reward,
+            "terminals": tr.terminated,
+            "truncated": tr.truncated,
+            "infos/action_log_probs": log_prob,
+            **before,
+        }
+        return (new_state, params, act_key), rows
+
+    def run(state, params, act_key, t0, idx):
+        ts = t0 + jnp.arange(chunk, dtype=jnp.int32)
+        (state, _, _), rows = jax.lax.scan(body, (state, params, act_key), (ts, idx))
+        return state, rows
+
+    fn = jax.jit(run)
+    _FNS[cache_key] = fn
+    return fn
+
+
+def _reset_fn(env, num_envs: int) -> Callable:
+    cache_key = ("reset", env, num_envs)
+    if cache_key not in _FNS:
+        _FNS[cache_key] = jax.jit(lambda key: env.reset(key, num_envs))
+    return _FNS[cache_key]
+
+
+def rollout(
+    env,
+    spec,
+    params,
+    boundaries: np.ndarray | None,
+    size: int,
+    num_envs: int,
+    key: jax.Array,
+    chunk_steps: int | None,
+    progress: bool,
+    desc: str,
+) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+    """Collect `size` rows (D4RL raw layout, env-major, cut) with params [K, ...].
+
+    boundaries: None (K = 1) or replay_boundaries(...) over the flat stream.
+    """
+    e = num_envs
+    t_len = math.ceil(size / e)
+    chunk = int(chunk_steps or DEFAULT_CHUNK)
+    n_chunks = math.ceil(t_len / chunk)
+    chunk = math.ceil(t_len / n_chunks)  # balanced: fewer than n_chunks wasted steps per env
+    per_env = boundaries is not None and len(boundaries) > 2
+    fn = _chunk_fn(env, spec, e, chunk, per_env)
+    reset_key, act_key = jax.random.split(key)
+    state = _reset_fn(env, e)(reset_key)
+    params = jax.tree.map(jnp.asarray, params)
+    if boundaries is None:
+        params = jax.tree.map(lambda x: x[None], params)
+
+    o, a, nq, nv = env.obs_dim, env.action_dim, env.nq, env.nv
+    layout = {
+        "observations": ((o,), np.float32),
+        "actions": ((a,), np.float32),
+        "next_observations": ((o,), np.float32),
+        "rewards": ((), np.float32),
+        "terminals": ((), np.bool_),
+        "truncated": ((), np.bool_),
+        "infos/action_log_probs": ((), np.float32),
+        "infos/qpos": ((nq,), np.float64),
+        "infos/qvel": ((nv,), np.float64),
+    }
+    buf = {k: np.empty((e, t_len) + shape, dt) for k, (shape, dt) in layout.items()}
+    stream_start = (np.arange(e, dtype=np.int64) * t_len)[None, :]
+
+    def snapshot_index(t0: int) -> np.ndarray:
+        if not per_env:
+            return np.zeros((chunk, e), np.int32)
+        g = stream_start + np.arange(t0, t0 + chunk, dtype=np.int64)[:, None]
+        k = np.searchsorted(boundaries, g, side="right") - 1
+        return np.clip(k, 0, len(boundaries) - 2).astype(np.int32)
+
+    timing = {"first_chunk_s": 0.0, "first_chunk_rows": 0}
+    t_start = time.perf_counter()
+    bar = tqdm(total=e * t_len, desc=desc, unit="step", unit_scale=True, disable=not progress,
+               smoothing=0.1)
+
+    def store(t0: int, rows) -> None:
+        rows = jax.device_get(rows)
+        if "_state_rows" in rows:
+            qpos, qvel = env.impl.qpos_qvel_f64(types.SimpleNamespace(rows=rows.pop("_state_rows")))
+            rows["infos/qpos"], rows["infos/qvel"] = qpos, qvel
+        n = min(chunk, t_len - t0)
+        for k, v in rows.items():
+            buf[k][:, t0 : t0 + n] = np.swapaxes(np.asarray(v)[:n], 0, 1)
+        if not timing["first_chunk_rows"]:
+            timing["first_chunk_s"] = time.perf_counter() - t_start
+            timing["first_chunk_rows"] = e * n
+        bar.update(e * n)
+
+    try:
+        pending = None
+        for c in range(n_chunks):
+            t0 = c * chunk
+            state, rows = fn(state, params, act_key, jnp.int32(t0), jnp.asarray(snapshot_index(t0)))
+            if pending is not None:
+                store(*pending)
+            pending = (t0, rows)
+            if c == 0:  # the first call (compilation included) is timed on its own
+                store(*pending)
+                pending = None
+        if pending is not None:
+            store(*pending)
+    finally:
+        bar.close()
+    timing["collect_s"] = time.perf_counter() - t_start
+    timing["collected_rows"] = e * t_len
+
+    flat = {k: v.reshape((e * t_len,) + v.shape[2:])[:size] for k, v in buf.items()}
+    terminals = flat["terminals"]
+    timeouts = flat.pop("truncated").copy()
+    ends = np.minimum(np.arange(1, e + 1, dtype=np.int64) * t_len, size) - 1
+    ends = np.unique(ends[ends >= 0])  # last row of every (cut) stream
+    timeouts[ends] |= ~terminals[ends]
+    flat["timeouts"] = timeouts
+    if per_env:
+        g = np.arange(size, dtype=np.int64)
+        snapshot = np.searchsorted(boundaries, g, side="right") - 1
+        flat["infos/policy_index"] = snapshot.astype(np.int32)
+    return flat, timing
+
+

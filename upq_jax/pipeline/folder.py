@@ -1,0 +1,136 @@
+"""The results folder: its guards (task and preset, writable, fingerprints of finished stages),
+the per-stage folders, and the record of which device ran which epochs."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Callable
+from pathlib import Path
+
+import jax
+
+from upq_jax import config as C
+from upq_jax.checkpoint import Checkpointer, write_json
+from upq_jax.pipeline.settings import Stages
+
+Log = Callable[[str], None]
+
+
+class ResultsFolderError(ValueError):
+    """The results folder holds something else, or cannot be written."""
+
+
+def default_out(task: str, preset: str) -> Path:
+    return Path("results") / task / preset
+
+
+def _check_writable(path: Path) -> None:
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".write_probe"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        raise ResultsFolderError(
+            f"results folder {path} is not writable ({e.strerror}); choose another with --out"
+        ) from None
+
+
+def prepare_out(st: Stages) -> Path:
+    """Create/validate the results folder: a different task or preset there is an error."""
+    out = st.out
+    _check_writable(out)
+    cfg_path = out / "config.json"
+    want = {"task": st.task, "preset": st.preset}
+    if cfg_path.exists():
+        have = json.loads(cfg_path.read_text())
+        if {k: have.get(k) for k in want} != want and not st.force:
+            raise ResultsFolderError(
+                f"{out} holds results of task={have.get('task')} preset={have.get('preset')}; "
+                "pass --force to overwrite or choose another --out"
+            )
+    else:
+        record_config(st)
+    return out
+
+
+def record_config(st: Stages) -> None:
+    """config.json: the settings behind the folder's results (rewritten once stages accept them)."""
+    write_json(st.out / "config.json", {"task": st.task, "preset": st.preset, "data": C.to_dict(st.data),
+                                        "pretrain": C.to_dict(st.pretrain), "finetune": C.to_dict(st.finetune)})
+
+
+def stage_dir(out: Path, name: str, fp: str, force: bool, log: Log) -> tuple[Path, bool]:
+    """(folder, done) for a stage; clears it when forced or when it belongs to another config."""
+    d = out / name
+    done, stage = d / "done.json", d / "stage.json"
+    if d.exists():
+        old = json.loads(stage.read_text()).get("fingerprint") if stage.exists() else None
+        if force or (old is not None and old != fp):
+            if not force:
+                raise ResultsFolderError(
+                    f"{d} was made with a different {name} config (or upstream data); "
+                    "pass --force to redo it or choose another --out"
+                )
+            log(f"[{name}] --force: removing {d}")
+            shutil.rmtree(d)
+        elif done.exists():
+            log(f"[{name}] done already ({d}); skipping")
+            return d, True
+        elif stage.exists():
+            log(f"[{name}] resuming unfinished stage in {d}")
+    d.mkdir(parents=True, exist_ok=True)
+    write_json(stage, {"fingerprint": fp})
+    return d, False
+
+
+def record_device(d: Path, ckpt: Checkpointer) -> None:
+    """``d/devices.json``: which device ran which epochs of the stage, as
+    [{"device", "first_epoch"}], one entry per process that resumed it (epochs a process
+    ran past its last checkpoint are redone by the next, which replaces its entry)."""
+    path, first = d / "devices.json", (ckpt.latest_step() or 0) + 1
+    seen = json.loads(path.read_text()) if path.exists() else []
+    seen = [x for x in seen if x["first_epoch"] < first] + [{"device": jax.devices()[0].device_kind,
+                                                             "first_epoch": first}]
+    write_json(path, seen)
+
+
+def format_devices(devices: list[dict], n_epochs: int) -> str:
+    """[{"device", "first_epoch"}] -> "A" or "A (epochs 1-620), B (621-1000)"; epochs before
+    the first entry (a stage begun before devices.json existed) are "unrecorded"; consecutive
+    processes on the same kind of device make one range."""
+    if devices and devices[0]["first_epoch"] > 1:
+        devices = [{"device": "unrecorded", "first_epoch": 1}, *devices]
+    devices = [x for i, x in enumerate(devices) if i == 0 or x["device"] != devices[i - 1]["device"]]
+    if len(devices) <= 1:
+        return devices[0]["device"] if devices else "unrecorded"
+    ends = [x["first_epoch"] - 1 for x in devices[1:]] + [n_epochs]
+    return ", ".join(f"{x['device']} ({'epochs ' if i == 0 else ''}{x['first_epoch']}-{end})"
+                     for i, (x, end) in enumerate(zip(devices, ends, strict=True)))
+
+
+def file_stamp(path: Path) -> str:
+    s = os.stat(path)
+    return f"{s.st_size}-{int(s.st_mtime)}"
+
+
+def stage_devices(out: Path) -> str | None:
+    """Where a folder's finished stages ran, from their devices.json: "X" when one device ran
+    both, else "fine-tuning: X; pretraining: A (epochs 1-620), B (621-1000)"."""
+    cfg = json.loads((out / "config.json").read_text()) if (out / "config.json").exists() else {}
+    have = {}
+    for name, label in (("finetune", "fine-tuning"), ("pretrain", "pretraining")):
+        done, rec = out / name / "done.json", out / name / "devices.json"
+        if not done.exists():
+            continue
+        if rec.exists():
+            devices = json.loads(rec.read_text())
+            have[label] = format_devices(devices, cfg.get(name, {}).get("epochs") or devices[-1]["first_epoch"])
+        elif "device" in (info := json.loads(done.read_text())):  # fine-tuned before devices.json existed
+            have[label] = info["device"]
+    if len(set(have.values())) == 1 and "fine-tuning" in have:
+        return have["fine-tuning"]
+    return "; ".join(f"{k}: {v}" for k, v in have.items()) or None
+

@@ -1,0 +1,27 @@
+"""What one pipeline run is asked to do: the task, the preset, every stage's config and the
+results folder (validated on construction)."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from upq_jax import config as C
+
+
+@dataclasses.dataclass
+class Stages:
+    """Everything one pipeline run needs."""
+
+    task: str
+    preset: str
+    data: C.DataConfig
+    pretrain: C.PretrainConfig
+    finetune: C.FinetuneConfig
+    out: Path
+    force: bool = False
+    progress: bool = True
+
+    def __post_init__(self):
+        for section in ("data", "pretrain", "finetune"):
+            C.validate(section, getattr(self, section))

@@ -1,0 +1,243 @@
+"""The pipeline's stages data -> pretrain -> finetune -> report, run into one results folder.
+
+Layout of a results folder (default ``results/<task>/<preset>``)::
+
+    config.json                 what was asked for (task, preset, every stage's config)
+    dataset.json                which dataset was used (source, path, statistics)
+    pretrain/  stage.json, metrics.jsonl, ckpt/, ensemble.msgpack, devices.json, done.json
+    finetune/  stage.json, metrics.jsonl, ckpt/, devices.json, done.json
+    summary.json, summary.md, curves.png
+
+A stage whose ``done.json`` carries the same fingerprint (its config and everything upstream)
+is skipped; an unfinished stage resumes from its latest checkpoint; a stage whose fingerprint
+differs stops with an error unless ``force`` is set (then it and the stages after it are redone).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from upq_jax import config as C
+from upq_jax import pytree
+from upq_jax.agents import cql, upq
+from upq_jax.checkpoint import Checkpointer, write_json
+from upq_jax.data import Dataset, DatasetInfo
+from upq_jax.envs import make_env, normalized_score, parse_task
+from upq_jax.networks import AgentSpec
+from upq_jax.pipeline.datasets import data_fingerprint, stage_data
+from upq_jax.pipeline.folder import Log, file_stamp, prepare_out, record_config, record_device, stage_dir
+from upq_jax.pipeline.placement import eval_site, host_worker
+from upq_jax.pipeline.report import report
+from upq_jax.pipeline.settings import Stages
+from upq_jax.replay import density
+from upq_jax.training import finetune as F
+from upq_jax.training import pretrain, runner
+from upq_jax.training.evaluate import on_host
+from upq_jax.training.sharding import default_mesh
+
+
+def stage_pretrain(st: Stages, dataset: Dataset, info: DatasetInfo, log: Log = print) -> Path:
+    cfg = st.pretrain
+    fp = C.fingerprint(cfg, data_fingerprint(info))
+    d, done = stage_dir(st.out, "pretrain", fp, st.force, log)
+    ens_path = d / "ensemble.msgpack"
+    if done:
+        return ens_path
+    env = make_env(st.task, cfg.backend)
+    spec = AgentSpec(env.obs_dim, env.action_dim, cfg.hidden)
+    ccfg = cql.CQLConfig(spec, cfg.num_random, cfg.with_lagrange, cfg.deterministic_backup,
+                         cfg.next_actions_at, cfg.bc_steps)
+    hp = cql.CQLHParams.create(env.action_dim, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr,
+                               alpha_lr=cfg.actor_lr, min_q_weight=cfg.min_q_weight,
+                               lagrange_threshold=cfg.lagrange_threshold)
+    key = jax.random.key(cfg.seed)
+    k_init, k_train, k_eval = jax.random.split(key, 3)
+    states = pretrain.init_agents(k_init, ccfg, cfg.n_agents)
+    epoch_fn = pretrain.make_epoch_fn(cfg.steps_per_epoch, cfg.batch_size, mesh=default_mesh(cfg.n_agents))
+    eval_fn = pretrain.make_eval_fn(env, spec, cfg.eval_episodes)
+    site = eval_site(cfg)
+    env_name = parse_task(st.task)[0]
+    log(f"[pretrain] {cfg.n_agents} CQL agents x {cfg.epochs} epochs x {cfg.steps_per_epoch} updates "
+        f"on {info.n_transitions} transitions ({jax.default_backend()}); evaluation every {cfg.eval_every} "
+        f"epochs on the " + ("host CPU, beside training" if site == "host" else "training device"))
+
+    def eval_row(returns):
+        agent_ret, ens_ret = (np.asarray(x) for x in returns)
+        return {
+            "return_agents": agent_ret.mean(1), "score_agents": normalized_score(env_name, agent_ret.mean(1)),
+            "return_ensemble": float(ens_ret.mean()), "return_ensemble_std": float(ens_ret.std()),
+            "score_ensemble": float(normalized_score(env_name, ens_ret.mean())),
+        }
+
+    def evaluate(states, e):
+        return eval_row(eval_fn(states.actor, jax.random.fold_in(k_eval, e)))
+
+    def epoch(states, e):
+        # the agents after e epochs are evaluated beside (host) or before (device) epoch e + 1
+        due = e > 0 and e % cfg.eval_every == 0
+        if due and worker is not None:
+            prior = worker.submit(lambda a, k: eval_row(on_host(eval_fn, a, k)), states.actor,
+                                  jax.random.fold_in(k_eval, e))
+        elif due:
+            prior = evaluate(states, e)
+        keys = jax.random.split(jax.random.fold_in(k_train, e), cfg.n_agents)
+        states, m = epoch_fn(states, keys, dataset, hp)
+        m = {k: np.asarray(v) for k, v in m.items()}
+        if due:
+            m["prior_eval"] = prior.result() if worker is not None else prior
+        return states, m
+
+    ckpt = Checkpointer(d / "ckpt")
+    record_device(d, ckpt)
+    loop = runner.EpochLoop(
+        name="pretrain", n_epochs=cfg.epochs, steps_per_epoch=cfg.steps_per_epoch, epoch_fn=epoch,
+        eval_fn=evaluate, eval_every=cfg.eval_every, deferred_eval=True, checkpointer=ckpt,
+        ckpt_every=cfg.ckpt_every, metrics_path=d / "metrics.jsonl", progress=st.progress,
+        postfix=lambda rows: _latest(rows, ("critic_loss", "return_ensemble"), "{:.1f}"),
+    )
+    with host_worker(site) as worker:
+        states, rows = runner.run(loop, states, resume=True)
+    pretrain.save_ensemble(ens_path, states, {"task": st.task, "dataset": data_fingerprint(info)})
+    last = next((r for r in reversed(rows) if "return_ensemble" in r), {})
+    write_json(d / "done.json", {"fingerprint": fp, "final_eval": last})
+    log(f"[pretrain] wrote {ens_path}")
+    return ens_path
+
+
+# ----------------------------------------------------------------------------- finetune
+def run_grid(cfg: C.FinetuneConfig) -> list[dict]:
+    """The runs axis: seeds x betas, seed-major."""
+    return [{"beta": float(b), "seed": s} for s in range(cfg.seeds) for b in cfg.betas]
+
+
+def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_path: Path,
+                   log: Log = print) -> Path:
+    cfg = st.finetune
+    fp = C.fingerprint(cfg, data_fingerprint(info), str(ensemble_path), file_stamp(ensemble_path))
+    d, done = stage_dir(st.out, "finetune", fp, st.force, log)
+    if done:
+        return d
+    spec, params, _ = pretrain.load_ensemble(ensemble_path)
+    n = int(params["log_alpha"].shape[0])
+    agent = upq.from_members(upq.UPQConfig(spec, n, cfg.target), params["actor"], params["critic"],
+                             init_alpha=cfg.init_alpha)
+    env = make_env(st.task, cfg.backend)
+    if (env.obs_dim, env.action_dim) != (spec.obs_dim, spec.action_dim):
+        raise ValueError(f"{ensemble_path}: ensemble dims ({spec.obs_dim}, {spec.action_dim}) do not "
+                         f"match {st.task} ({env.obs_dim}, {env.action_dim})")
+    runs = run_grid(cfg)
+    eval_on = eval_site(cfg)
+    loop_cfg = F.LoopConfig(cfg.env_steps_per_epoch, cfg.updates_per_epoch, cfg.batch_size,
+                            cfg.density_batch_size, cfg.sampling, eval_episodes=cfg.eval_episodes,
+                            eval_in="train" if eval_on == "train" else "collect")
+    capacity = cfg.online_capacity or cfg.epochs * cfg.env_steps_per_epoch
+    key = jax.random.key(cfg.seed)
+    k_runs, k_eval = jax.random.split(key)
+    run_keys = jax.numpy.stack([jax.random.fold_in(k_runs, r["seed"]) for r in runs])
+    offline = dataset.transitions
+    states = F.init_runs(run_keys, agent, offline, env, loop_cfg, capacity, cfg.init_online_fraction)
+    hps = pytree.stack([
+        F.FinetuneHParams(
+            upq.UPQHParams.create(env.action_dim, beta=r["beta"], gamma=cfg.gamma, tau=cfg.tau,
+                                  actor_lr=cfg.lr, critic_lr=cfg.lr, alpha_lr=cfg.lr),
+            density.DensityHParams.create(lr=cfg.lr, temperature=cfg.temperature),
+        ) for r in runs
+    ])
+    write_json(d / "stage.json", {"fingerprint": fp, "runs": runs})
+    mesh = default_mesh(len(runs))
+    train_fn = F.make_epoch_fn(env, loop_cfg, mesh=mesh)
+    train_eval_fn = F.make_epoch_fn(env, loop_cfg, mesh=mesh, evaluate=True)
+    eval_fn = F.make_eval_fn(env, spec, cfg.eval_episodes, mesh=mesh)
+    env_name = parse_task(st.task)[0]
+    where = f"{mesh.size} devices" if mesh is not None else f"1 {jax.default_backend()} device"
+    log(f"[finetune] {len(runs)} runs (betas {list(cfg.betas)} x {cfg.seeds} seeds; runs of one seed share "
+        f"its random stream) x {cfg.epochs} epochs of {cfg.env_steps_per_epoch} env steps, "
+        f"sampling={cfg.sampling}, backend={cfg.backend}, on {where}; evaluation on the "
+        + {"host": "host CPU, beside training", "train": "training device, during training"}.get(
+            eval_on, "training device, during collection"))
+
+    run_seeds = jax.numpy.asarray([r["seed"] for r in runs])
+
+    def eval_keys(e):
+        """[R] keys of the evaluation after e epochs: one per seed (its betas play the same
+        episodes), whatever else the sweep holds, so a run alone evaluates as in the sweep."""
+        return jax.vmap(jax.random.fold_in, in_axes=(None, 0))(jax.random.fold_in(k_eval, e), run_seeds)
+
+    def eval_row(ret, env_steps):
+        """returns [R, E] of the policy after `env_steps` [R] online steps -> metrics-row fields."""
+        ret = np.asarray(ret)
+        return {"return": ret.mean(1), "return_std": ret.std(1), "score": normalized_score(env_name, ret.mean(1)),
+                "eval_env_steps": np.asarray(env_steps)}
+
+    def epoch(states, e):
+        # the policy after e epochs is evaluated while epoch e + 1 collects with it
+        n_chunks = cfg.first_epoch_multiplier if e == 0 else 1
+        start_steps = states.env_steps
+        due = e % cfg.eval_every == 0
+        if due and worker is not None:
+            pending = worker.submit(lambda a, k: np.asarray(F.host_eval(env, spec, cfg.eval_episodes, a, k)),
+                                    states.agent.actor, eval_keys(e))
+            states, m = train_fn(states, hps, offline, n_chunks)
+            m = {**m, "eval_return": pending.result()}
+        elif due:
+            states, m = train_eval_fn(states, hps, offline, n_chunks, eval_keys(e))
+        else:
+            states, m = train_fn(states, hps, offline, n_chunks)
+        m = {k: np.asarray(v) for k, v in m.items()}
+        if "eval_return" in m:
+            m["prior_eval"] = eval_row(m.pop("eval_return"), start_steps)
+        ep = m.pop("train_episodes")
+        total = m.pop("train_return_sum")  # mean return of the episodes that ended this epoch
+        m["train_return"] = np.array([t / k if k else None for t, k in zip(total, ep, strict=False)], dtype=object)
+        m["train_episodes"] = ep
+        m["env_steps"] = np.asarray(states.env_steps)
+        return states, m
+
+    def evaluate(states, e):
+        return eval_row(eval_fn(states.agent.actor, eval_keys(e)), states.env_steps)
+
+    ckpt = Checkpointer(d / "ckpt")
+    record_device(d, ckpt)
+    loop = runner.EpochLoop(
+        name="finetune", n_epochs=cfg.epochs, steps_per_epoch=cfg.updates_per_epoch, epoch_fn=epoch,
+        eval_fn=evaluate, eval_every=cfg.eval_every, eval_initial=True, deferred_eval=True,
+        checkpointer=ckpt, ckpt_every=cfg.ckpt_every,
+        metrics_path=d / "metrics.jsonl", progress=st.progress,
+        postfix=lambda rows: _latest(rows, ("return",), "{:.0f}"),
+    )
+    with host_worker(eval_on) as worker:
+        states, rows = runner.run(loop, states, resume=True)
+    write_json(d / "done.json", {"fingerprint": fp, "runs": runs, "wall_s": rows[-1]["wall_s"] if rows else 0.0})
+    return d
+
+
+def _latest(rows: list[dict], keys: tuple[str, ...], fmt: str) -> dict:
+    """Progress-bar fields: each key's mean in the newest row that has it."""
+    out = {}
+    for k in keys:
+        row = next((r for r in reversed(rows) if r.get(k) is not None), None)
+        if row is not None:
+            out[k] = fmt.format(float(np.nanmean(np.asarray(row[k], dtype=float))))
+    return out
+
+
+def stage_report(st: Stages, log: Log = print) -> dict:
+    return report(st.out, st.task, st.preset, log=log)
+
+
+def run_all(st: Stages, upto: str = "report", ensemble: Path | None = None, log: Log = print) -> dict | None:
+    """Run the stages in order up to `upto` ("data", "pretrain", "finetune" or "report")."""
+    prepare_out(st)
+    dataset, info = stage_data(st, log)
+    if upto == "data":
+        return None
+    ens = ensemble if ensemble is not None else stage_pretrain(st, dataset, info, log)
+    if upto != "pretrain":
+        stage_finetune(st, dataset, info, Path(ens), log)
+    record_config(st)  # every stage run so far accepted these settings
+    if upto in ("pretrain", "finetune"):
+        return None
+    return stage_report(st, log)
