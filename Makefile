@@ -3,26 +3,44 @@ PYTHON ?= python3
 VENV   ?= .venv
 BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed
+LOCK   := requirements.lock
 TASK   ?= walker2d-medium-replay
 PRESET ?= paper
 ARGS   ?=
+# pytest workers: one per core, at most 4 (each holds a few GB of compiled programs)
+WORKERS ?= -n auto --maxprocesses 4
 
-.PHONY: install test run bench lint clean
+.PHONY: install lock test test-all run table1 bench lint clean
 
-$(STAMP): pyproject.toml
+# the exact versions the suite passed with (requirements.lock), then the package itself
+$(STAMP): $(LOCK) pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
-	$(BIN)/python -m pip install -q -e ".[dev]"
+	$(BIN)/python -m pip install -q -r $(LOCK)
+	$(BIN)/python -m pip install -q --no-deps -e .
 	touch $(STAMP)
 
 install: $(STAMP)
 
-# one pytest worker per core, at most 4 (each holds ~4 GB of compiled programs); ARGS="-n 0" runs serially
+# regenerate the lock after changing a dependency range in pyproject.toml (then run make test-all)
+lock: $(STAMP)
+	$(BIN)/python -m uv pip compile pyproject.toml --extra dev --python-version 3.11 \
+	  --python-platform x86_64-manylinux_2_28 -o $(LOCK)
+
+# the fast tier: every module's core behaviour (tests not marked slow)
 test: $(STAMP)
-	$(BIN)/python -m pytest -n auto --maxprocesses 4 $(ARGS)
+	$(BIN)/python -m pytest $(WORKERS) -m "not slow" $(ARGS)
+
+# everything
+test-all: $(STAMP)
+	$(BIN)/python -m pytest $(WORKERS) $(ARGS)
 
 run: $(STAMP)
 	$(BIN)/python -m upq_jax run --task $(TASK) --preset $(PRESET) $(ARGS)
+
+# Table 1 and Figure 2 (experiments/table1.py): runs what is missing, then tabulates
+table1: $(STAMP)
+	$(BIN)/python experiments/table1.py $(ARGS)
 
 bench: $(STAMP)
 	$(BIN)/python -m upq_jax bench all $(ARGS)

@@ -11,6 +11,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from upq_jax.envs.registry import parse_task
+from upq_jax.envs.versions import MjxVersionError
 from upq_jax.types import Transition
 
 BACKENDS = ("mjx", "mujoco")
@@ -175,6 +176,8 @@ def _make(env_name: str, backend: str, max_episode_steps: int, options: tuple) -
     if backend == "mjx":
         try:
             from upq_jax.envs.mjx_backend import MjxBackend as cls
+        except MjxVersionError:
+            raise
         except ImportError as e:
             raise ImportError(f"the 'mjx' backend needs the mujoco-mjx package ({e}); "
                               "the 'mujoco' backend (C MuJoCo) does not") from None

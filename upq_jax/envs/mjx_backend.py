@@ -11,6 +11,10 @@ import jax
 import jax.numpy as jnp
 
 from upq_jax.envs.spec import SPECS, load_model
+from upq_jax.envs.versions import MjxVersionError, installed_versions, version_mismatch
+
+if (_mismatch := version_mismatch(*installed_versions())) is not None:
+    raise MjxVersionError(_mismatch)
 
 with contextlib.redirect_stdout(io.StringIO()):  # mjx prints a note when warp is absent
     from mujoco import mjx
