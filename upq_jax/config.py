@@ -48,7 +48,8 @@ class PretrainConfig:
     num_random: int = 10
     bc_steps: int = 40_000
     deterministic_backup: bool = True
-    next_actions_at: Literal["next_obs", "obs"] = "next_obs"
+    next_actions_at: Literal["obs", "next_obs"] = "obs"
+    """where CQL scores the actions a' ~ pi(.|s'): at s (the references' estimator) or at s'"""
     actor_lr: float = 1e-4
     critic_lr: float = 3e-4
     eval_every: int = 50

@@ -3,9 +3,11 @@
 SAC with twin Q and automatic temperature, plus the conservative term of the official CQL
 code: an importance-sampled logsumexp over `num_random` uniform actions, `num_random` actions
 from pi(.|s) and `num_random` from pi(.|s') minus Q at the dataset actions, weighted by
-`min_q_weight` (optionally the Lagrange version with a threshold). By default the
-next-state actions are evaluated at s' (`next_actions_at="next_obs"`); "obs" reproduces the
-official code, which evaluates them at s. The policy is behaviour-cloned for the first
+`min_q_weight` (optionally the Lagrange version with a threshold). The actions a' ~ pi(.|s')
+are scored at s, Q(s, a') - log pi(a'|s'), as the official CQL code, young-geng's JAX CQL and
+CORL all do (`next_actions_at="obs"`, the default): an importance-sampled proposal for the
+logsumexp at s. `next_actions_at="next_obs"` scores them at s' instead (mixing another state's
+Q into s's logsumexp; kept for comparison with ensembles pretrained that way). The policy is behaviour-cloned for the first
 `bc_steps` updates (official `policy_eval_start`), and the backup is deterministic (no
 entropy term in the target) unless `deterministic_backup=False`.
 """
@@ -35,7 +37,7 @@ class CQLConfig:
     num_random: int = 10
     with_lagrange: bool = False
     deterministic_backup: bool = True
-    next_actions_at: Literal["next_obs", "obs"] = "next_obs"
+    next_actions_at: Literal["obs", "next_obs"] = "obs"
     bc_steps: int = 40_000
 
     def __post_init__(self):
