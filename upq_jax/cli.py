@@ -42,7 +42,8 @@ class RunArgs:
     """require a device kind; 'gpu' fails clearly when JAX sees none"""
     no_progress: bool = False
     ensemble: Path | None = None
-    """(finetune) start from this pretrained ensemble file instead of pretraining"""
+    """(finetune) start from this pretrained ensemble instead of pretraining: a file, or a task
+    name with a shipped ensemble (`python -m upq_jax tasks` lists them)"""
     data: C.DataConfig = dataclasses.field(default_factory=C.DataConfig)
     pretrain: C.PretrainConfig = dataclasses.field(default_factory=C.PretrainConfig)
     finetune: C.FinetuneConfig = dataclasses.field(default_factory=C.FinetuneConfig)
@@ -84,7 +85,10 @@ def _pipeline(cmd: str, argv: list[str]) -> int:
     st = P.Stages(task, args.preset, args.data, args.pretrain, args.finetune,
                   args.out or P.default_out(task, args.preset), args.force, not args.no_progress)
     upto = {"pretrain": "pretrain", "finetune": "finetune", "run": "report"}[cmd]
-    P.run_all(st, upto=upto, ensemble=args.ensemble)
+    from upq_jax.pipeline.ensembles import resolve_ensemble
+
+    ensemble = resolve_ensemble(args.ensemble) if args.ensemble is not None else None
+    P.run_all(st, upto=upto, ensemble=ensemble)
     return 0
 
 
@@ -160,6 +164,9 @@ def _tasks(argv: list[str]) -> int:
     print("paper tasks:  " + ", ".join(TASKS))
     for name, path in default_paths().items():
         print(f"{name:8s} datasets: {path}")
+    from upq_jax.pipeline.ensembles import describe_available, ensemble_dir
+
+    print(f"pretrained ensembles: {describe_available()} (finetune --ensemble TASK looks in {ensemble_dir()})")
     return 0
 
 
