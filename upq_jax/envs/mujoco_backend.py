@@ -181,6 +181,53 @@ class MujocoBackend:
             return self._batches[n][0].nthread if n in self._batches else None
 
     # ---- host side ------------------------------------------------------------------------
+    def replay(self, actions: np.ndarray, starts: np.ndarray, start_qpos: np.ndarray, start_qvel: np.ndarray,
+               max_episode_steps: int = 1000) -> dict[str, np.ndarray]:
+        """Re-simulate one env's stream of T steps on the host, bit for bit as `Env.step` made it.
+
+        actions [T, A] (the exact actions taken) · starts [E] int (the steps at which episodes
+        began, increasing, starts[0] = 0) · start_qpos [E, nq] / start_qvel [E, nv] float32 (each
+        episode's start state, as `Env.qpos_qvel` gave it). Each episode plays until the next start;
+        one that ends (termination or time limit) anywhere else means the stream was not made by
+        these physics, and raises ValueError. Returns D4RL raw rows [T]: observations, actions,
+        next_observations, rewards, terminals, timeouts (the time limit, or the cut before a start
+        that is not an episode's end) and infos/qpos, infos/qvel (float64, before each step).
+        """
+        actions = np.asarray(actions, np.float32)
+        t_len, nq, nv = len(actions), self.nq, self.nv
+        starts = np.asarray(starts, np.int64)
+        if not len(starts) or starts[0] != 0 or np.any(np.diff(starts) <= 0) or starts[-1] >= t_len:
+            raise ValueError(f"starts must increase from 0 and stay below {t_len} steps, got {starts[:5]}...")
+        ends = np.append(starts[1:], t_len)
+        qs, vs = slice(self._qpos_off, self._qpos_off + nq), slice(self._qvel_off, self._qvel_off + nv)
+        o = nq - 1 + nv
+        rows = {"observations": np.empty((t_len, o), np.float32), "actions": actions,
+                "next_observations": np.empty((t_len, o), np.float32), "rewards": np.empty(t_len, np.float32),
+                "terminals": np.zeros(t_len, bool), "timeouts": np.zeros(t_len, bool),
+                "infos/qpos": np.empty((t_len, nq)), "infos/qvel": np.empty((t_len, nv))}
+        no_reset = np.zeros(nq + nv, np.float32)  # a done step's restart is the next episode's start
+        for e, (a, b) in enumerate(zip(starts, ends, strict=True)):
+            state = self._row0_f64.copy()
+            state[qs], state[vs] = start_qpos[e], start_qvel[e]
+            for t in range(a, b):
+                limit = t - a + 1 >= max_episode_steps
+                packed = np.concatenate([actions[t], [np.float32(limit)], no_reset]).astype(np.float32)
+                operand = np.concatenate([state.view(np.uint32), packed.view(np.uint32)])
+                before = state
+                new_rows, out = self._host_step(operand)
+                state = rows_to_f64(new_rows)
+                qpos, qvel, rew, term = out[:nq], out[nq : nq + nv], out[nq + nv], out[nq + nv + 1] > 0.5
+                rows["infos/qpos"][t], rows["infos/qvel"][t] = before[qs], before[vs]
+                rows["observations"][t] = self.spec.obs(before[qs].astype(np.float32),
+                                                        before[vs].astype(np.float32), np)
+                rows["next_observations"][t] = self.spec.obs(qpos, qvel, np)
+                rows["rewards"][t], rows["terminals"][t] = rew, term
+                if (term or limit) and t != b - 1:
+                    raise ValueError(f"the re-simulated episode {e} ended at step {t}, the recorded one at "
+                                     f"{b - 1}: the stream was not made by these physics")
+            rows["timeouts"][b - 1] = not rows["terminals"][b - 1]
+        return rows
+
     def _batch(self, n: int) -> tuple[mj_batch.Batch, threading.Lock]:
         with self._lock:
             if n not in self._batches:

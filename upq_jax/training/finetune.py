@@ -52,6 +52,15 @@ class LoopConfig:
     eval_in: Literal["collect", "train"] = "collect"
     """the phase whose scan plays them: "collect" (in the collection envs' batched step) or
     "train" (one step per update, the mujoco backend's physics beside the accelerator's update)"""
+    reset_each_epoch: bool = False
+    """start fresh episodes at every epoch's collection and mark its last step truncated (rlkit's
+    path collector, which made D4RL's medium-replay data); else episodes run on across epochs"""
+    quantize_actions: bool = False
+    """round the collection's actions to float16 before stepping (so a run's exact actions are
+    stored in half the bytes: the behaviour runs behind the medium-replay datasets)"""
+    record_starts: bool = False
+    """also return each step's env state (qpos, qvel) after it, stats["starts"], so the start
+    state of every episode can be stored and the run re-simulated exactly (`mujoco_backend`)"""
 
     @property
     def uses_density(self) -> bool:
@@ -126,7 +135,12 @@ def collect(state: FinetuneState, offline: Transition, env, loop: LoopConfig, ev
     n, n_eval = loop.num_envs, (loop.eval_episodes if eval_key is not None else 0)
     length = max(loop.env_steps, env.max_episode_steps) if n_eval else loop.env_steps
     eval_env = env.reset(eval_key, n_eval) if n_eval else None
-    env_state = pytree.concat(state.env, eval_env) if n_eval else state.env
+    train_env = state.env
+    if loop.reset_each_epoch:
+        k_collect, k_reset = jax.random.split(k_collect)
+        train_env = env.reset(k_reset, n)
+    first = env.qpos_qvel(train_env) if loop.record_starts else None
+    env_state = pytree.concat(train_env, eval_env) if n_eval else train_env
 
     def body(carry, xs):
         env_state, acc = carry
@@ -135,6 +149,8 @@ def collect(state: FinetuneState, offline: Transition, env, loop: LoopConfig, ev
         # depend on how many evaluation envs step beside it (XLA's CPU GEMMs round by shape)
         mu_e, std_e = ensemble_policy(spec.actor_apply, actor, env_state.obs[:n])
         action, _ = tanh_gaussian_sample(k, mu_e, std_e)
+        if loop.quantize_actions:
+            action = action.astype(jnp.float16).astype(jnp.float32)
         if n_eval:  # tanh(mu_E), the evaluation policy
             action = jnp.concatenate([action, deterministic_ensemble_action(spec.actor_apply, actor,
                                                                             env_state.obs[n:])])
@@ -147,14 +163,20 @@ def collect(state: FinetuneState, offline: Transition, env, loop: LoopConfig, ev
             acc = rollout_tally(acc, None, jax.tree.map(lambda x: x[n:], tr))
         done = tr.terminated[:n] | tr.truncated[:n]
         train = jax.tree.map(lambda x: x[:n], tr)
-        return (new_env, acc), (train, done, new_env.last_return[:n])
+        if loop.reset_each_epoch:  # the episode running at the epoch's end is cut there
+            cut = (t == loop.env_steps - 1) & ~train.terminated
+            train = train.replace(truncated=train.truncated | cut)
+        after = jax.tree.map(lambda x: x[:n], env.qpos_qvel(new_env)) if loop.record_starts else ()
+        return (new_env, acc), (train, done, new_env.last_return[:n], after)
 
     acc = (None, *rollout_init(eval_env)[1:]) if n_eval else ()  # the envs are in env_state
     xs = (jnp.arange(length), jax.random.split(k_collect, length))
-    (env_state, acc), (tr, done, last_ret) = jax.lax.scan(body, (env_state, acc), xs)
-    tr, done, last_ret = jax.tree.map(lambda x: x[: loop.env_steps], (tr, done, last_ret))
+    (env_state, acc), (tr, done, last_ret, after) = jax.lax.scan(body, (env_state, acc), xs)
+    tr, done, last_ret, after = jax.tree.map(lambda x: x[: loop.env_steps], (tr, done, last_ret, after))
     rep = replay.add(state.replay.replace(offline=offline), _flatten_steps(tr))
     stats = {"train_episodes": jnp.sum(done), "train_return_sum": jnp.sum(jnp.where(done, last_ret, 0.0))}
+    if loop.record_starts:  # the state before each step: the first, then every step's successor
+        stats["starts"] = jax.tree.map(lambda f, a: jnp.concatenate([f[None], a[:-1]]), first, after)
     if n_eval:
         stats["eval_return"] = acc[1]
     new_state = state.replace(replay=rep.replace(offline=None), env=jax.tree.map(lambda x: x[:n], env_state),
