@@ -1,5 +1,6 @@
-"""Training curves like the paper's Figure 2: return vs environment steps, one line per method,
-shaded over seeds (mean +- std). Written atomically as PNG."""
+"""Training curves like the paper's Figure 2: return vs online environment steps, one line per
+method (the mean over seeds), shaded by the sample standard deviation over seeds (mean +- std);
+a panel without data says "not run yet". Written atomically as PNG."""
 
 from __future__ import annotations
 
@@ -9,8 +10,10 @@ from pathlib import Path
 import numpy as np
 
 from upq_jax.checkpoint import write_atomic
+from upq_jax.envs import TASKS
 
-Curves = dict[str, tuple[np.ndarray, np.ndarray]]  # method -> (env_steps [T], returns [S, T])
+Curves = dict[str, tuple[np.ndarray, np.ndarray]]  # method -> (env_steps [T], returns [S, T]; NaN: not evaluated)
+Panel = tuple[Curves, dict[str, float] | None] | None  # (curves, reference levels drawn dashed) or None: no data
 
 
 def _thousands(x: float, _pos=None) -> str:
@@ -18,11 +21,20 @@ def _thousands(x: float, _pos=None) -> str:
     return f"{x / 1000:g}k" if abs(x) >= 1000 else f"{x:g}"
 
 
-def _draw(ax, curves: Curves, title: str, reference: dict[str, float] | None, colors) -> None:
-    for i, (method, (steps, returns)) in enumerate(curves.items()):
+def seed_std(returns: np.ndarray) -> np.ndarray:
+    """[S, T] -> [T] sample standard deviation (ddof 1) over the evaluated seeds; 0 under two."""
+    ok = np.isfinite(returns)
+    dev = np.where(ok, returns - np.nanmean(returns, 0), 0.0)
+    return np.sqrt((dev**2).sum(0) / np.maximum(ok.sum(0) - 1, 1))
+
+
+def _draw(ax, curves: Curves, title: str, reference: dict[str, float] | None, color: dict[str, str]) -> None:
+    for method, (steps, returns) in curves.items():
         returns = np.atleast_2d(np.asarray(returns, np.float64))
-        mean, std = returns.mean(0), returns.std(0)
-        c = colors[i % len(colors)]
+        keep = np.isfinite(returns).any(0)  # steps at which some seed has evaluated
+        steps, returns = np.asarray(steps)[keep], returns[:, keep]
+        mean, std = np.nanmean(returns, 0), seed_std(returns)
+        c = color[method]
         ax.plot(steps, mean, color=c, label=f"{method} (n={returns.shape[0]})")
         if returns.shape[0] > 1:
             ax.fill_between(steps, mean - std, mean + std, color=c, alpha=0.2, linewidth=0)
@@ -30,16 +42,16 @@ def _draw(ax, curves: Curves, title: str, reference: dict[str, float] | None, co
             ax.axhline(reference[method], color=c, linestyle="--", linewidth=0.8, alpha=0.7)
     ax.set_title(title, fontsize=9)
     ax.xaxis.set_major_formatter(_thousands)
-    ax.set_xlabel("environment steps", fontsize=8)
+    ax.set_xlabel("online environment steps", fontsize=8)
     ax.set_ylabel("average return", fontsize=8)
     ax.tick_params(labelsize=7)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=6, loc="best")
 
 
-def plot_panels(panels: dict[str, tuple[Curves, dict[str, float] | None]], path: str | Path,
-                ncols: int = 3) -> Path:
-    """One axis per panel title -> (curves, reference levels drawn dashed, e.g. the paper's)."""
+def figure_panels(panels: dict[str, Panel], ncols: int = 3):
+    """A matplotlib Figure with one axis per panel title, in order; one colour per method in
+    every panel; a None panel is an empty axis saying "not run yet"."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -49,18 +61,46 @@ def plot_panels(panels: dict[str, tuple[Curves, dict[str, float] | None]], path:
     ncols = min(ncols, n)
     nrows = -(-n // ncols)
     fig, axes = plt.subplots(nrows, ncols, figsize=(4.4 * ncols, 3.3 * nrows), dpi=120, squeeze=False)
-    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    for ax, (title, (curves, ref)) in zip(axes.flat, panels.items(), strict=False):
-        _draw(ax, curves, title, ref, colors)
+    palette = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    methods = dict.fromkeys(m for p in panels.values() if p for m in p[0])
+    color = {m: palette[i % len(palette)] for i, m in enumerate(methods)}
+    for ax, (title, panel) in zip(axes.flat, panels.items(), strict=False):
+        if panel:
+            _draw(ax, panel[0], title, panel[1], color)
+        else:
+            ax.set_title(title, fontsize=9)
+            ax.text(0.5, 0.5, "not run yet", ha="center", va="center", transform=ax.transAxes, alpha=0.6)
+            ax.set_xticks([])
+            ax.set_yticks([])
     for ax in list(axes.flat)[n:]:
-        ax.axis("off")
-    if any(ref for _, ref in panels.values()):
-        fig.text(0.995, 0.005, "dashed: paper, Table 1", ha="right", va="bottom", fontsize=7, alpha=0.7)
-    fig.tight_layout()
+        fig.delaxes(ax)
+    notes = ["shaded: mean +- std over seeds"]
+    if any(p and p[1] for p in panels.values()):
+        notes.append("dashed: paper, Table 1")
+    fig.text(0.995, 0.005, "; ".join(notes), ha="right", va="bottom", fontsize=7, alpha=0.7)
+    fig.tight_layout(rect=(0, 0.015, 1, 1))
+    plt.close(fig)  # the caller saves it; the Figure stays usable
+    return fig
+
+
+def save_png(fig, path: str | Path) -> Path:
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
-    plt.close(fig)
     return write_atomic(path, buf.getvalue())
+
+
+def plot_panels(panels: dict[str, Panel], path: str | Path, ncols: int = 3) -> Path:
+    """One axis per panel title -> (curves, reference levels drawn dashed, e.g. the paper's)."""
+    return save_png(figure_panels(panels, ncols), path)
+
+
+def plot_figure2(panels: dict[str, Panel], path: str | Path):
+    """The paper's Figure 2: the 12 tasks (rows random / medium / medium-replay / medium-expert,
+    columns halfcheetah / hopper / walker2d); tasks missing from `panels` say "not run yet".
+    Writes `path` and returns the Figure."""
+    fig = figure_panels({task: panels.get(task) for task in TASKS}, ncols=3)
+    save_png(fig, path)
+    return fig
 
 
 def plot_curves(curves: Curves, path: str | Path, title: str,

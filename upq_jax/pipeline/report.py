@@ -35,6 +35,11 @@ def overrides(out: Path, preset: str) -> dict[str, object]:
     return diff
 
 
+def comparable(preset: str, changed: dict[str, object]) -> bool:
+    """Comparable to the paper's Table 1: the paper preset, unmodified but for the seeds and betas swept."""
+    return preset == "paper" and set(changed) <= _SAME_PROTOCOL
+
+
 def summarize(out: Path, task: str, preset: str, device: str | None = None) -> tuple[dict, dict]:
     """Final table of a finished (or partial) results folder: ours beside the paper's Table 1.
 
@@ -74,7 +79,7 @@ def summarize(out: Path, task: str, preset: str, device: str | None = None) -> t
                       "initial_return": float(returns[0, idx].mean()),
                       "paper": paper_value(task, method), "note": f"after {int(steps[-1])} env steps"})
     summary = {"task": task, "preset": preset, "overrides": changed,
-               "comparable": preset == "paper" and set(changed) <= _SAME_PROTOCOL,
+               "comparable": comparable(preset, changed),
                "device": device or stage_devices(out) or jax.devices()[0].device_kind,
                "env_steps": int(steps[-1]) if rows else 0,
                "table": table,
