@@ -1,111 +1,333 @@
-"""Reproduce the paper's Table 1 and Figure 2 for a set of tasks through the product's CLI.
+"""The paper's Table 1 and Figure 2 over the 12 tasks, and an aggregate with confidence intervals.
 
-    python experiments/table1.py --tasks walker2d-medium-replay hopper-medium-replay \
-        halfcheetah-medium-replay --seeds 2            # runs, then tabulates
-    python experiments/table1.py --collect-only --results results   # tabulate existing folders
+    python experiments/table1.py                       # run what is missing, then tabulate
+    python experiments/table1.py --tasks hopper-medium --seeds 4 -- --pretrain.ckpt-every 20
+    python experiments/table1.py --collect-only        # tabulate existing results alone
+    make table1 ARGS=--collect-only
 
-Writes into --out (default experiments/results): table1.md and table1.csv (ours beside the
-paper's numbers) and figure2.png (one panel per task), from each task's results folder
-``<results>/<task>/<preset>/summary.json`` and its finetune metrics.
+Running: each task of --tasks (default: the 12 of `upq_jax.envs.TASKS`) goes through the
+product's CLI, ``python -m upq_jax run --task T --preset paper --finetune.seeds 4
+--finetune.betas 0.1 0.01 0.001 0 --out <results>/<T>`` (options after ``--`` are passed on),
+one process per task. A task whose ``finetune/done.json`` already holds every requested
+(beta, seed) is not started again; any other is handed to the pipeline, which skips its
+finished stages and resumes an unfinished one (a folder made with other settings stops with the
+pipeline's error; pass ``-- --force`` to redo it). A failed task is reported, the others go on,
+and the script exits 2 after tabulating.
+
+Tabulating reads only the results folders ``<results>/<task>`` (or ``<results>/<task>/<preset>``,
+the pipeline's default layout) and writes into --out (default experiments/results):
+
+- table1.csv: one row per task and method (CQL, Off2OnRL, UPQ b=0.1, b=0.01, b=0.001; all 12
+  tasks, empty fields where a cell has not run): ``seeds``, the final return over seeds
+  (``return_mean``, ``return_std``: sample std, ddof 1), ``last10_mean`` (each seed's mean of its
+  last 10 evaluations, averaged over seeds), ``score`` (the D4RL normalised score of
+  ``return_mean``), the paper's Table 1 return and its normalised score, the online env steps,
+  the dataset's source, whether the folder is comparable to the paper (the paper preset,
+  unchanged but for seeds and betas) and the device that ran it. The CQL row is the pretrained
+  agents' final evaluation (``seeds`` counts the agents; no online steps, no last-10 mean).
+- table1.md: the same, as Table 1 (ours beside the paper's) and one line per cell ("-": not run),
+  followed by the aggregate.
+- figure2.png: the paper's Figure 2, 12 panels (rows random / medium / medium-replay /
+  medium-expert, columns halfcheetah / hopper / walker2d), return vs online env steps, the mean
+  over seeds and a band of +- one sample std; the paper's final numbers dashed; panels without
+  data say "not run yet".
+- aggregate.json: beyond the paper, over the tasks that have every method: the IQM and the mean
+  of the normalised final scores (runs x tasks) with stratified bootstrap 95% confidence
+  intervals, and the probability that each UPQ beta improves on Off2OnRL with its 95% interval,
+  computed by rliable (``pip install -e ".[stats]"``); --reps bootstrap replications, seeded by
+  --bootstrap-seed (the same inputs give the same numbers).
+
+A run's evaluations are read from the folder's tidy ``metrics.csv`` when it has one, else from
+``finetune/metrics.jsonl`` (per-run lists, indexed as ``finetune/stage.json``'s "runs").
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import importlib.util
 import io
 import json
+import subprocess
 import sys
+import types
+import warnings
 from pathlib import Path
 
-from upq_jax import cli
-from upq_jax import pipeline as P
-from upq_jax.checkpoint import write_atomic
-from upq_jax.envs import TASKS
-from upq_jax.paper import METHODS, paper_value
-from upq_jax.pipeline.plots import plot_panels
+import numpy as np
+
+from upq_jax.checkpoint import read_jsonl, write_atomic, write_json
+from upq_jax.envs import TASKS, normalized_score
+from upq_jax.paper import METHODS, method_name, paper_value
+from upq_jax.pipeline.folder import stage_devices
+from upq_jax.pipeline.plots import plot_figure2
+from upq_jax.pipeline.report import comparable, overrides
+
+BETAS = (0.1, 0.01, 0.001, 0.0)
+LAST = 10  # evaluations averaged in last10_mean
+COLUMNS = ("task", "method", "seeds", "return_mean", "return_std", "last10_mean", "score", "paper", "paper_score",
+           "env_steps", "dataset_source", "comparable", "device")
 
 
-def collect(results: Path, preset: str, tasks: list[str], device: str | None = None) -> tuple[list[dict], dict]:
-    rows, panels = [], {}
-    for task in tasks:
-        out = results / task / preset
-        if not ((out / "finetune" / "stage.json").exists() or (out / "pretrain" / "done.json").exists()):
-            print(f"[table1] {task}: no finished pretraining or fine-tuning in {out}; skipped", file=sys.stderr)
-            continue
-        P.report(out, task, preset, device, log=lambda _: None)  # refresh the folder's own summary
-        summary, curves = P.summarize(out, task, preset, device)
-        for r in summary["table"]:
-            rows.append({"task": task, "method": r["method"], "return_mean": round(r["return_mean"], 1),
-                         "return_std": round(r["return_std"], 1), "n": r["n"], "score": round(r["score"], 1),
-                         "last5_mean": round(r["last5_mean"], 1) if "last5_mean" in r else None,
-                         "comparable": summary["comparable"],
-                         "paper": r.get("paper"), "env_steps": summary["env_steps"], "device": summary["device"],
-                         "dataset_source": (summary.get("dataset") or {}).get("source")})
-        if curves:
-            panels[task] = (curves, {m: paper_value(task, m) for m in curves} if preset == "paper" else None)
-    return rows, panels
+def task_folder(results: Path, task: str, preset: str) -> Path:
+    """``results/task``, or the pipeline's default ``results/task/preset`` where only that exists."""
+    flat, nested = results / task, results / task / preset
+    return nested if not (flat / "config.json").exists() and (nested / "config.json").exists() else flat
 
 
-def to_markdown(rows: list[dict], preset: str) -> str:
-    lines = [f"Average return after fine-tuning (preset {preset}); ours as mean +- std over seeds "
-             "(n), the paper's Table 1 in brackets.", "",
-             "| task | " + " | ".join(METHODS) + " |", "|---|" + "---|" * len(METHODS)]
-    by_task: dict[str, dict[str, dict]] = {}
-    for r in rows:
-        by_task.setdefault(r["task"], {})[r["method"]] = r
-    for task, cells in by_task.items():
-        out = []
-        for m in METHODS:
-            r, paper = cells.get(m), paper_value(task, m)
-            ours = "-" if r is None else f"{r['return_mean']:.1f} +- {r['return_std']:.1f} (n={r['n']})"
-            out.append(f"{ours} [{paper if paper is not None else '-'}]")
-        lines.append(f"| {task} | " + " | ".join(out) + " |")
-    runs = {r["task"]: f"{r['device']}; online env steps: {r['env_steps']}" for r in rows}
-    if len(set(runs.values())) == 1:
-        lines += ["", f"Device(s): {next(iter(runs.values()))}."]
+def read_evaluations(folder: Path) -> list[dict]:
+    """Every fine-tuning evaluation of a results folder, one dict per run and evaluation:
+    {"method", "beta", "seed", "env_steps", "return"}; from ``metrics.csv`` (its finetune rows that
+    hold a return) where the folder has one, else from ``finetune/metrics.jsonl`` and ``stage.json``."""
+    tidy = folder / "metrics.csv"
+    if tidy.exists():
+        with tidy.open(newline="") as f:
+            rows = [r for r in csv.DictReader(f) if r.get("stage", "finetune") == "finetune" and r.get("return")]
+        at = "eval_env_steps" if rows and "eval_env_steps" in rows[0] else "env_steps"
+        evals = [(r["beta"], r["seed"], r[at], r["return"]) for r in rows]
     else:
-        lines += ["", "Device(s):"] + [f"- {task}: {where}." for task, where in runs.items()]
-    if not all(r["comparable"] for r in rows):
-        lines += ["", "Some runs use a reduced configuration (see each folder's summary.md): NOT comparable "
-                  "to the paper."]
-    return "\n".join(lines) + "\n"
+        stage = folder / "finetune" / "stage.json"
+        runs = json.loads(stage.read_text()).get("runs", []) if stage.exists() else []
+        evals = [(run["beta"], run["seed"], row["eval_env_steps"][i], row["return"][i])
+                 for row in read_jsonl(folder / "finetune" / "metrics.jsonl") if runs and "return" in row
+                 for i, run in enumerate(runs)]
+    return [{"method": method_name(float(b)), "beta": float(b), "seed": int(float(s)), "env_steps": int(float(t)),
+             "return": float(r)} for b, s, t, r in evals]
 
 
-def main(argv=None):
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--tasks", nargs="+", default=list(TASKS))
-    p.add_argument("--preset", default="paper")
-    p.add_argument("--seeds", type=int, default=2)
-    p.add_argument("--results", type=Path, default=Path("results"), help="where task folders live")
-    p.add_argument("--out", type=Path, default=Path("experiments/results"))
-    p.add_argument("--collect-only", action="store_true")
-    p.add_argument("--device-name", default=None, help="device to name where a folder does not record it")
-    p.add_argument("extra", nargs=argparse.REMAINDER, help="more `run` options after --")
-    a = p.parse_args(argv)
-    if not a.collect_only:
-        for task in a.tasks:
-            args = ["run", "--task", task, "--preset", a.preset, "--finetune.seeds", str(a.seeds),
-                    "--out", str(a.results / task / a.preset)] + [x for x in a.extra if x != "--"]
-            if cli.main(args) != 0:
-                return 2
-    rows, panels = collect(a.results, a.preset, a.tasks, a.device_name)
-    if not rows:
-        print("[table1] nothing to tabulate", file=sys.stderr)
-        return 2
-    a.out.mkdir(parents=True, exist_ok=True)
-    write_atomic(a.out / f"table1-{a.preset}.md", to_markdown(rows, a.preset))
+def curves(evals: list[dict]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """method -> (env steps [T], returns [seeds, T]; NaN where a seed has not evaluated), in METHODS order."""
+    out = {}
+    for method in sorted({e["method"] for e in evals}, key=lambda m: (METHODS + (m,)).index(m)):
+        mine = [e for e in evals if e["method"] == method]
+        steps = np.array(sorted({e["env_steps"] for e in mine}))
+        seeds = sorted({e["seed"] for e in mine})
+        ret = np.full((len(seeds), len(steps)), np.nan)
+        for e in mine:
+            ret[seeds.index(e["seed"]), np.searchsorted(steps, e["env_steps"])] = e["return"]
+        out[method] = (steps, ret)
+    return out
+
+
+def cql_returns(folder: Path) -> np.ndarray | None:
+    """The pretrained agents' final evaluation returns (pretrain/done.json), or None."""
+    done = folder / "pretrain" / "done.json"
+    ev = json.loads(done.read_text()).get("final_eval", {}) if done.exists() else {}
+    return np.asarray(ev["return_agents"], np.float64) if "return_agents" in ev else None
+
+
+def _cell(task: str, method: str, final: np.ndarray | None, last10: float | None, env_steps: int | None,
+          info: dict) -> dict:
+    paper = paper_value(task, method)
+    row = {"task": task, "method": method, "seeds": 0 if final is None else len(final), **info,
+           "paper": paper, "paper_score": None if paper is None else round(float(normalized_score(task, paper)), 2)}
+    if final is not None:
+        row.update(return_mean=round(float(final.mean()), 2),
+                   return_std=round(float(final.std(ddof=1)), 2) if len(final) > 1 else None,
+                   last10_mean=None if last10 is None else round(last10, 2),
+                   score=round(float(normalized_score(task, final.mean())), 2), env_steps=env_steps)
+    return {c: row.get(c) for c in COLUMNS}
+
+
+def collect(results: Path, preset: str) -> tuple[list[dict], dict, dict]:
+    """(table rows for every task x method, Figure 2 panels, task -> method -> per-seed final
+    normalised scores) from the results folders alone."""
+    rows, panels, scores = [], {}, {}
+    for task in TASKS:
+        folder = task_folder(results, task, preset)
+        cfg = json.loads((folder / "config.json").read_text()) if (folder / "config.json").exists() else {}
+        data = json.loads((folder / "dataset.json").read_text()) if (folder / "dataset.json").exists() else {}
+        have = {}  # method -> (final returns [seeds], last-10 mean, env steps)
+        if (cql := cql_returns(folder)) is not None:
+            have["CQL"] = (cql, None, 0)
+        task_curves = curves(read_evaluations(folder))
+        for method, (steps, ret) in task_curves.items():
+            done = [r[np.isfinite(r)] for r in ret]
+            have[method] = (np.array([r[-1] for r in done]), float(np.mean([r[-LAST:].mean() for r in done])),
+                            int(steps[np.isfinite(ret).any(0)][-1]))
+        info = {}
+        if have:
+            run_preset = cfg.get("preset", preset)
+            info = {"dataset_source": data.get("source"), "device": stage_devices(folder),
+                    "comparable": comparable(run_preset, overrides(folder, run_preset), data.get("source"))}
+            scores[task] = {m: normalized_score(task, v[0]) for m, v in have.items()}
+        for method in dict.fromkeys(METHODS + tuple(have)):
+            rows.append(_cell(task, method, *have.get(method, (None, None, None)), info))
+        if task_curves:
+            panels[task] = (task_curves, {m: paper_value(task, m) for m in task_curves})
+    return rows, panels, scores
+
+
+def _rliable():
+    """rliable's (library, metrics). rliable uses only arch.bootstrap; where arch's package
+    __init__ fails to import (arch 7.2 under pandas 3: TypeError from pandas' deprecate_kwarg),
+    arch is loaded as a bare package and only arch.bootstrap is imported."""
+    try:
+        from rliable import library, metrics
+    except ImportError as e:
+        raise ImportError(f'{e} (install the stats extra: pip install -e ".[stats]")') from None
+    except TypeError:
+        for name in [n for n in sys.modules if n == "arch" or n.startswith(("arch.", "rliable"))]:
+            del sys.modules[name]
+        arch = types.ModuleType("arch")
+        arch.__path__ = list(importlib.util.find_spec("arch").submodule_search_locations)
+        sys.modules["arch"] = arch
+        from rliable import library, metrics
+    return library, metrics
+
+
+def aggregate(scores: dict[str, dict[str, np.ndarray]], reps: int = 2000, seed: int = 0) -> dict:
+    """Over the tasks that have every method: IQM and mean of the normalised final scores with
+    stratified bootstrap 95% CIs, and P(UPQ beta > Off2OnRL) with its 95% CI (rliable). Each
+    method's runs are its first k seeds (k: its fewest over those tasks; CQL's runs are its agents)."""
+    tasks = [t for t in TASKS if t in scores and all(len(scores[t].get(m, ())) for m in METHODS)]
+    out = {"tasks": tasks, "n_tasks": len(tasks), "methods": {}, "probability_of_improvement": {},
+           "score": "D4RL normalised score of each run's final evaluation", "confidence": 0.95,
+           "reps": reps, "bootstrap_seed": seed}
+    if not tasks:
+        return out
+    library, metrics = _rliable()
+    k = {m: min(len(scores[t][m]) for t in tasks) for m in METHODS}
+    mat = {m: np.stack([scores[t][m][:k[m]] for t in tasks], axis=1) for m in METHODS}  # [runs, tasks]
+    pairs = {m: (mat[m], mat["Off2OnRL"]) for m in METHODS if m.startswith("UPQ")}
+    state = np.random.get_state()
+    np.random.seed(seed)  # rliable's stratified resampling draws from numpy's global generator
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)  # arch: random_state is deprecated (rliable passes it)
+            rs = np.random.RandomState(seed)
+            point, ci = library.get_interval_estimates(
+                mat, lambda x: np.array([metrics.aggregate_iqm(x), metrics.aggregate_mean(x)]), reps=reps,
+                random_state=rs)
+            p_point, p_ci = library.get_interval_estimates(pairs, metrics.probability_of_improvement, reps=reps,
+                                                           random_state=rs)
+    finally:
+        np.random.set_state(state)
+    for m in METHODS:
+        lo, hi = np.asarray(ci[m]).reshape(2, 2)
+        out["methods"][m] = {"runs": k[m], "iqm": float(point[m][0]), "iqm_ci": [float(lo[0]), float(hi[0])],
+                             "mean": float(point[m][1]), "mean_ci": [float(lo[1]), float(hi[1])]}
+    for m in pairs:
+        out["probability_of_improvement"][m] = {"over": "Off2OnRL", "p": float(p_point[m]),
+                                                "ci": [float(x) for x in np.ravel(p_ci[m])]}
+    return out
+
+
+def _num(x, digits: int = 1) -> str:
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def to_markdown(rows: list[dict], agg: dict) -> str:
+    by = {(r["task"], r["method"]): r for r in rows}
+    tasks = list(dict.fromkeys(r["task"] for r in rows))
+    lines = ["# Table 1: average return after online fine-tuning", "",
+             "Ours: the final evaluation, mean +- sample std over seeds (n seeds; for CQL, n pretrained agents); "
+             "the paper's Table 1 in brackets; \"-\": not run.", "",
+             "| task | " + " | ".join(METHODS) + " |", "|---|" + "---|" * len(METHODS)]
+    for t in tasks:
+        cells = []
+        for m in METHODS:
+            r = by[(t, m)]
+            ours = "-" if not r["seeds"] else f"{r['return_mean']:.1f} +- {_num(r['return_std'])} (n={r['seeds']})"
+            cells.append(f"{ours} [{_num(r['paper'])}]")
+        lines.append(f"| {t} | " + " | ".join(cells) + " |")
+    lines += ["", "## Every cell", "",
+              f"last {LAST}: each seed's mean of its last {LAST} evaluations, averaged over seeds; normalised: "
+              "D4RL score of the final mean; comparable: the paper preset, unchanged but for seeds and betas.", "",
+              "| task | method | seeds | final return | last 10 | normalised | paper | paper normalised | "
+              "online env steps | data | comparable | device |", "|" + "---|" * 12]
+    for r in rows:
+        ran = bool(r["seeds"])
+        lines.append(f"| {r['task']} | {r['method']} | {r['seeds']} | "
+                     + (f"{r['return_mean']:.1f} +- {_num(r['return_std'])}" if ran else "-")
+                     + f" | {_num(r['last10_mean'])} | {_num(r['score'])} | {_num(r['paper'])} | "
+                       f"{_num(r['paper_score'])} | {r['env_steps'] if ran else '-'} | {r['dataset_source'] or '-'} | "
+                       f"{'-' if r['comparable'] is None else 'yes' if r['comparable'] else 'no'} | "
+                       f"{r['device'] or '-'} |")
+    return "\n".join(lines + ["", *aggregate_markdown(agg)]) + "\n"
+
+
+def aggregate_markdown(agg: dict) -> list[str]:
+    lines = ["## Aggregate over tasks (beyond the paper)", ""]
+    if not agg["tasks"]:
+        return lines + ["No task has every method yet."]
+    runs = ", ".join(f"{m} {v['runs']}" for m, v in agg["methods"].items())
+    lines += [f"Over the {agg['n_tasks']} of {len(TASKS)} tasks that have every method ({', '.join(agg['tasks'])}): "
+              f"{agg['score']}; runs per task: {runs}. Stratified bootstrap {agg['confidence']:.0%} confidence "
+              f"intervals ({agg['reps']} replications, seed {agg['bootstrap_seed']}), computed by rliable.", "",
+              "| method | IQM [95% CI] | mean [95% CI] |", "|---|---|---|"]
+    for m, v in agg["methods"].items():
+        lines.append(f"| {m} | {v['iqm']:.1f} [{v['iqm_ci'][0]:.1f}, {v['iqm_ci'][1]:.1f}] | "
+                     f"{v['mean']:.1f} [{v['mean_ci'][0]:.1f}, {v['mean_ci'][1]:.1f}] |")
+    lines += ["", "Probability of improvement over Off2OnRL (P(X > Off2OnRL) on a task, averaged over tasks):", ""]
+    for m, v in agg["probability_of_improvement"].items():
+        lines.append(f"- {m}: {v['p']:.2f} [{v['ci'][0]:.2f}, {v['ci'][1]:.2f}]")
+    return lines
+
+
+def to_csv(rows: list[dict]) -> str:
     buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=list(rows[0]))
+    w = csv.DictWriter(buf, fieldnames=COLUMNS, lineterminator="\n")
     w.writeheader()
     w.writerows(rows)
-    write_atomic(a.out / f"table1-{a.preset}.csv", buf.getvalue())
-    wrote = [a.out / f"table1-{a.preset}.md", a.out / f"table1-{a.preset}.csv"]
-    if panels:  # tasks whose fine-tuning has evaluated
-        wrote.append(plot_panels(panels, a.out / f"figure2-{a.preset}.png"))
-    print(to_markdown(rows, a.preset))
-    print(json.dumps({"wrote": [str(f) for f in wrote]}))
-    return 0
+    return buf.getvalue()
+
+
+def finished(folder: Path, seeds: int, betas: tuple[float, ...]) -> bool:
+    """Fine-tuning done there with every requested (beta, seed)."""
+    done = folder / "finetune" / "done.json"
+    have = {(float(r["beta"]), r["seed"]) for r in json.loads(done.read_text())["runs"]} if done.exists() else set()
+    return {(float(b), s) for s in range(seeds) for b in betas} <= have
+
+
+def run_missing(tasks: list[str], results: Path, preset: str, seeds: int, betas: tuple[float, ...],
+                extra: list[str]) -> list[str]:
+    """Run each unfinished task through the CLI, one process each; the tasks that failed."""
+    failed = []
+    for task in tasks:
+        folder = task_folder(results, task, preset)
+        if finished(folder, seeds, betas):
+            print(f"[table1] {task}: fine-tuned already in {folder}; skipped", file=sys.stderr)
+            continue
+        cmd = [sys.executable, "-m", "upq_jax", "run", "--task", task, "--preset", preset, "--finetune.seeds",
+               str(seeds), "--finetune.betas", *map(str, betas), "--out", str(folder), *extra]
+        print("[table1] " + " ".join(cmd[1:]), file=sys.stderr)
+        if subprocess.call(cmd) != 0:
+            print(f"[table1] {task}: the run failed; going on", file=sys.stderr)
+            failed.append(task)
+    return failed
+
+
+def write_outputs(results: Path, out: Path, preset: str, reps: int, seed: int) -> dict:
+    rows, panels, scores = collect(results, preset)
+    agg = aggregate(scores, reps, seed)
+    written = [write_atomic(out / "table1.csv", to_csv(rows)), write_atomic(out / "table1.md", to_markdown(rows, agg)),
+               write_json(out / "aggregate.json", agg)]
+    fig = plot_figure2(panels, out / "figure2.png")
+    return {"rows": rows, "aggregate": agg, "figure": fig, "wrote": [str(p) for p in written + [out / "figure2.png"]]}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--tasks", nargs="+", default=list(TASKS), help="tasks to run (all 12 are tabulated)")
+    p.add_argument("--preset", default="paper")
+    p.add_argument("--seeds", type=int, default=4)
+    p.add_argument("--betas", type=float, nargs="+", default=list(BETAS))
+    p.add_argument("--results", type=Path, default=Path("experiments/results"), help="where task folders live")
+    p.add_argument("--out", type=Path, default=Path("experiments/results"))
+    p.add_argument("--collect-only", action="store_true", help="tabulate existing results; run nothing")
+    p.add_argument("--reps", type=int, default=2000, help="bootstrap replications of the aggregate")
+    p.add_argument("--bootstrap-seed", type=int, default=0)
+    p.add_argument("extra", nargs=argparse.REMAINDER, help="more `run` options after --")
+    a = p.parse_args(argv)
+    unknown = sorted(set(a.tasks) - set(TASKS))
+    if unknown:
+        p.error(f"unknown tasks {', '.join(unknown)}; valid: {', '.join(TASKS)}")
+    failed = [] if a.collect_only else run_missing(a.tasks, a.results, a.preset, a.seeds, tuple(a.betas),
+                                                   [x for x in a.extra if x != "--"])
+    res = write_outputs(a.results, a.out, a.preset, a.reps, a.bootstrap_seed)
+    print(json.dumps({"wrote": res["wrote"], "aggregate_tasks": res["aggregate"]["n_tasks"], "failed": failed}))
+    return 2 if failed else 0
 
 
 if __name__ == "__main__":

@@ -1,31 +1,164 @@
-"""experiments/table1.py's Markdown table: the paper's values beside ours, and where each ran."""
+"""experiments/table1.py on fake results folders (the files the pipeline writes): the CSV's numbers
+against numpy, the aggregate against a direct IQM, Figure 2's 12 panels, and what it would run."""
 
+import csv
+import json
+
+import numpy as np
+import pytest
 from scripts import load_script
+
+from upq_jax.envs import REF_SCORES, TASKS
+from upq_jax.paper import METHODS, method_name, paper_value
 
 table1 = load_script("experiments/table1.py", "table1")
 
-
-def _row(task, method, device, env_steps, ret=100.0):
-    return {"task": task, "method": method, "return_mean": ret, "return_std": 5.0, "n": 2, "score": 1.0,
-            "last5_mean": None, "comparable": True, "paper": None, "env_steps": env_steps, "device": device,
-            "dataset_source": "generated"}
+BETAS = (0.1, 0.01, 0.001, 0.0)
+N_EVALS = 14  # more than the 10 of last10_mean
 
 
-def test_markdown_names_one_device_line_when_every_task_shares_it():
-    rows = [_row("walker2d-medium-replay", "CQL", "H100", 200000),
-            _row("hopper-medium-replay", "Off2OnRL", "H100", 200000, ret=3000.0)]
-    md = table1.to_markdown(rows, "paper")
-    assert "| walker2d-medium-replay | 100.0 +- 5.0 (n=2) [3142.1] | - [4760.9] |" in md
-    assert "| hopper-medium-replay | - [1698.8] | 3000.0 +- 5.0 (n=2) [3521.6] |" in md
-    assert md.count("Device(s)") == 1 and "Device(s): H100; online env steps: 200000." in md
-    assert "NOT comparable" not in md
+def _score(task, x):
+    lo, hi = REF_SCORES[task.split("-")[0]]
+    return 100 * (np.asarray(x) - lo) / (hi - lo)
 
 
-def test_markdown_lists_each_task_where_devices_or_steps_differ():
-    rows = [_row("walker2d-medium-replay", "CQL", "fine-tuning: H100; pretraining: H200", 200000),
-            _row("hopper-medium-replay", "CQL", "pretraining: H100", 0)]
-    rows[1]["comparable"] = False
-    md = table1.to_markdown(rows, "paper")
-    assert "- walker2d-medium-replay: fine-tuning: H100; pretraining: H200; online env steps: 200000." in md
-    assert "- hopper-medium-replay: pretraining: H100; online env steps: 0." in md
-    assert "NOT comparable" in md
+def _write(path, obj):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(obj))
+
+
+def fake_folder(folder, task, returns, agents, tidy=False, config=None):
+    """A results folder as the pipeline writes it; returns [seeds, betas, evals] -> the runs' evaluations."""
+    runs = [{"beta": b, "seed": s} for s in range(returns.shape[0]) for b in BETAS]
+    _write(folder / "config.json", {"task": task, "preset": "paper", **(config or {})})
+    _write(folder / "dataset.json", {"task": task, "source": "generated"})
+    _write(folder / "pretrain" / "done.json", {"fingerprint": "p", "final_eval": {"return_agents": list(agents)}})
+    if returns.shape[0] == 0:
+        return
+    _write(folder / "finetune" / "stage.json", {"fingerprint": "f", "runs": runs})
+    _write(folder / "finetune" / "done.json", {"fingerprint": "f", "runs": runs})
+    per_run = returns.reshape(-1, returns.shape[2])  # [R, T], seed-major as `runs`
+    steps = 1000 * np.arange(N_EVALS)
+    if tidy:
+        with (folder / "metrics.csv").open("w", newline="") as f:
+            w = csv.DictWriter(f, ["stage", "epoch", "task", "method", "beta", "seed", "env_steps", "return",
+                                   "critic_loss"])
+            w.writeheader()
+            w.writerow({"stage": "pretrain", "epoch": 5, "task": task, "return": 123.0})
+            for e in range(N_EVALS):
+                for i, run in enumerate(runs):
+                    w.writerow({"stage": "finetune", "epoch": e, "task": task, "method": "x", "beta": run["beta"],
+                                "seed": run["seed"], "env_steps": steps[e], "return": per_run[i, e]})
+                    w.writerow({"stage": "finetune", "epoch": e, "task": task, "beta": run["beta"],
+                                "seed": run["seed"], "env_steps": steps[e], "critic_loss": 1.0})
+    else:
+        lines = []
+        for e in range(N_EVALS):
+            lines.append({"epoch": e, "return": list(per_run[:, e]), "eval_env_steps": [int(steps[e])] * len(runs)})
+            lines.append({"epoch": e, "critic_loss": [1.0] * len(runs)})  # a training row without evaluation
+        (folder / "finetune" / "metrics.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+
+
+@pytest.fixture(scope="module")
+def results(tmp_path_factory):
+    """hopper-medium-replay: 3 seeds (jsonl); walker2d-medium: 2 seeds (metrics.csv, the pipeline's
+    nested <task>/paper layout); halfcheetah-random: pretraining alone, a changed setting."""
+    root = tmp_path_factory.mktemp("results")
+    rng = np.random.default_rng(0)
+    data = {"hopper-medium-replay": (rng.uniform(500, 3500, (3, 4, N_EVALS)), rng.uniform(500, 1500, 4)),
+            "walker2d-medium": (rng.uniform(1000, 5000, (2, 4, N_EVALS)), rng.uniform(2000, 3500, 4)),
+            "halfcheetah-random": (np.zeros((0, 4, N_EVALS)), rng.uniform(1000, 3000, 4))}
+    fake_folder(root / "hopper-medium-replay", "hopper-medium-replay", *data["hopper-medium-replay"])
+    fake_folder(root / "walker2d-medium" / "paper", "walker2d-medium", *data["walker2d-medium"], tidy=True)
+    fake_folder(root / "halfcheetah-random", "halfcheetah-random", *data["halfcheetah-random"],
+                config={"pretrain": {"epochs": 3}})
+    out = root / "out"
+    res = table1.write_outputs(root, out, "paper", reps=200, seed=0)
+    with (out / "table1.csv").open() as f:
+        rows = list(csv.DictReader(f))
+    return {"root": root, "out": out, "data": data, "res": res, "csv": rows}
+
+
+def test_csv_numbers_are_numpy_over_seeds(results):
+    rows = results["csv"]
+    assert tuple(rows[0]) == table1.COLUMNS
+    assert len(rows) == len(TASKS) * len(METHODS)
+    by = {(r["task"], r["method"]): r for r in rows}
+    for task, (ret, agents) in results["data"].items():
+        for j, beta in enumerate(BETAS if len(ret) else ()):
+            r = by[(task, method_name(beta))]
+            final = ret[:, j, -1]
+            assert int(r["seeds"]) == len(ret)
+            assert float(r["return_mean"]) == pytest.approx(final.mean(), abs=0.006)
+            assert float(r["return_std"]) == pytest.approx(final.std(ddof=1), abs=0.006)
+            assert float(r["last10_mean"]) == pytest.approx(ret[:, j, -10:].mean(), abs=0.006)
+            assert float(r["score"]) == pytest.approx(_score(task, final.mean()), abs=0.006)
+            assert int(r["env_steps"]) == 1000 * (N_EVALS - 1)
+            assert float(r["paper"]) == paper_value(task, r["method"])
+            assert r["dataset_source"] == "generated" and r["comparable"] == "False"  # only D4RL's data are
+        cql = by[(task, "CQL")]
+        assert int(cql["seeds"]) == 4 and cql["last10_mean"] == "" and int(cql["env_steps"]) == 0
+        assert float(cql["return_mean"]) == pytest.approx(agents.mean(), abs=0.006)
+        assert float(cql["return_std"]) == pytest.approx(agents.std(ddof=1), abs=0.006)
+    assert by[("halfcheetah-random", "CQL")]["comparable"] == "False"
+    assert by[("halfcheetah-random", "Off2OnRL")]["seeds"] == "0"
+    missing = by[("walker2d-random", "UPQ b=0.01")]
+    assert missing["seeds"] == "0" and missing["return_mean"] == "" and float(missing["paper"]) == 3190.8
+
+
+def test_markdown_marks_missing_cells_and_reports_the_aggregate(results):
+    md = (results["out"] / "table1.md").read_text()
+    assert "| walker2d-random | - [372.2] | - [2706.1] | - [2224.1] | - [3190.8] | - [2759.2] |" in md
+    assert "(n=3)" in md and "(n=2)" in md
+    assert "Over the 2 of 12 tasks that have every method (walker2d-medium, hopper-medium-replay)" in md
+
+
+def test_aggregate_iqm_and_mean_match_numpy_on_the_same_scores(results):
+    agg = json.loads((results["out"] / "aggregate.json").read_text())
+    assert agg == results["res"]["aggregate"] and agg["n_tasks"] == 2
+    assert set(agg["tasks"]) == {"hopper-medium-replay", "walker2d-medium"}
+    for m in METHODS:
+        if m == "CQL":
+            runs = [_score(t, results["data"][t][1]) for t in agg["tasks"]]
+        else:
+            j = [method_name(b) for b in BETAS].index(m)
+            runs = [_score(t, results["data"][t][0][:2, j, -1]) for t in agg["tasks"]]  # 2: the fewest seeds
+        x = np.sort(np.concatenate(runs))
+        cut = len(x) // 4
+        got = agg["methods"][m]
+        assert got["runs"] == len(runs[0])
+        assert got["iqm"] == pytest.approx(x[cut:len(x) - cut].mean(), rel=1e-9)
+        assert got["mean"] == pytest.approx(x.mean(), rel=1e-9)
+        assert got["iqm_ci"][0] <= got["iqm_ci"][1] and got["mean_ci"][0] <= got["mean"] <= got["mean_ci"][1]
+    assert set(agg["probability_of_improvement"]) == {"UPQ b=0.1", "UPQ b=0.01", "UPQ b=0.001"}
+    for v in agg["probability_of_improvement"].values():
+        assert 0 <= v["ci"][0] <= v["ci"][1] <= 1 and 0 <= v["p"] <= 1
+    assert table1.aggregate(table1.collect(results["root"], "paper")[2], reps=200, seed=0) == agg  # deterministic
+
+
+def test_figure2_has_twelve_panels(results):
+    fig = results["res"]["figure"]
+    assert [ax.get_title() for ax in fig.axes] == list(TASKS)
+    empty = [ax.get_title() for ax in fig.axes if any(t.get_text() == "not run yet" for t in ax.texts)]
+    assert sorted(empty) == sorted(set(TASKS) - {"hopper-medium-replay", "walker2d-medium"})
+    assert (results["out"] / "figure2.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_tidy_csv_and_jsonl_read_the_same(results, tmp_path):
+    ret = results["data"]["hopper-medium-replay"][0]
+    fake_folder(tmp_path / "a", "hopper-medium-replay", ret, [1.0], tidy=True)
+    assert table1.read_evaluations(tmp_path / "a") == table1.read_evaluations(results["root"] / "hopper-medium-replay")
+
+
+def test_runs_only_what_is_unfinished(results, monkeypatch):
+    calls = []
+    monkeypatch.setattr(table1.subprocess, "call", lambda cmd: calls.append(cmd) or 0)
+    root = results["root"]
+    failed = table1.run_missing(["hopper-medium-replay", "walker2d-medium", "hopper-medium"], root, "paper",
+                                3, BETAS, ["--no-progress"])
+    assert failed == []  # hopper-medium-replay has 3 seeds; walker2d-medium 2 of the 3 asked; hopper-medium none
+    assert [c[c.index("--task") + 1] for c in calls] == ["walker2d-medium", "hopper-medium"]
+    assert calls[0][1:] == ["-m", "upq_jax", "run", "--task", "walker2d-medium", "--preset", "paper",
+                            "--finetune.seeds", "3", "--finetune.betas", "0.1", "0.01", "0.001", "0.0",
+                            "--out", str(root / "walker2d-medium" / "paper"), "--no-progress"]
+    assert calls[1][calls[1].index("--out") + 1] == str(root / "hopper-medium")
