@@ -290,7 +290,7 @@ def test_minari_errors(tmp_path, monkeypatch):
     with pytest.raises(DatasetError, match="Minari has no such dataset"):
         read_minari("hopper", "random", tmp_path)
     monkeypatch.setitem(sys.modules, "minari", None)  # makes `import minari` fail
-    with pytest.raises(ImportError, match=r"pip install upq_jax\[minari\]"):
+    with pytest.raises(ImportError, match=r'pip install -e "\.\[minari\]"'):
         read_minari("hopper", "medium", tmp_path)
 
 
@@ -352,7 +352,7 @@ def test_resolution_order(home, monkeypatch, tmp_path):
     # A Minari copy wins over the cache, but only when minari is installed.
     minari_root = home / ".minari/datasets"
     (minari_root / "mujoco/hopper/medium-v0").mkdir(parents=True)
-    assert resolve()[1].source == "generated" and "pip install upq_jax[minari]" in logs[0]
+    assert resolve()[1].source == "generated" and 'pip install -e ".[minari]"' in logs[0]
     fake_minari(monkeypatch, minari_root)
     value, info = resolve()
     assert (value, info.source) == (1.0, "minari") and "v5" in logs[-1]
@@ -410,4 +410,4 @@ def test_resolution_errors(home, tmp_path):
     logs = []
     with pytest.raises(DatasetError, match="no dataset found"):
         resolve_dataset("hopper-medium", log=logs.append, dims=HOPPER)
-    assert "pip install upq_jax[minari]" in logs[0]
+    assert 'pip install -e ".[minari]"' in logs[0]

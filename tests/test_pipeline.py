@@ -307,6 +307,7 @@ def test_summary_of_a_folder_with_pretraining_only(tmp_path):
     (out / "pretrain").mkdir(parents=True)
     (out / "pretrain" / "done.json").write_text(json.dumps(
         {"final_eval": {"return_agents": [1000.0, 1200.0], "return_ensemble": 1100.0}}))
+    (out / "dataset.json").write_text(json.dumps({"source": "d4rl"}))  # only D4RL's own data are comparable
 
     def summary(pre_cfg):
         cfg = {"task": "walker2d-medium-replay", "preset": "paper", "data": C.to_dict(data),

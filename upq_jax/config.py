@@ -17,6 +17,8 @@ from upq_jax.envs.core import DEFAULT_BACKEND
 
 Backend = Literal["mjx", "mujoco"]
 Sampling = Literal["balanced", "uniform", "symmetric"]
+DataSource = Literal["auto", "d4rl", "minari", "generated"]
+LogKind = Literal["none", "csv", "tensorboard", "wandb"]
 PRESETS = ("paper", "quick", "test")
 
 
@@ -25,12 +27,41 @@ class DataConfig:
     """Where the offline dataset comes from (see `upq_jax.data.resolve_dataset`)."""
 
     dataset: Path | None = None
-    """an HDF5 file in D4RL layout; default: D4RL folder, Minari, then the generated cache"""
+    """a D4RL-layout HDF5 file or a Minari dataset (its folder, main_data.hdf5 or id); default: --data.source"""
+    source: DataSource = "auto"
+    """auto: D4RL folder, then Minari, then generated; d4rl / minari: that one or fail; generated: generated only"""
     size: int | None = None
     """transitions to generate when no dataset exists (default: D4RL's size for the task)"""
     backend: Backend = DEFAULT_BACKEND
     """environment backend for generation (C MuJoCo: exact, and fastest on the CPU cores it threads over)"""
     seed: int = 0
+    """seed of a generated dataset's rollouts"""
+
+
+@dataclasses.dataclass
+class WandbConfig:
+    """Weights & Biases (with --log wandb): one W&B run per stage and run; WANDB_MODE=offline works."""
+
+    project: str = "upq_jax"
+    """the W&B project"""
+    entity: str | None = None
+    """the W&B team or user (default: your default entity)"""
+    group: str | None = None
+    """the W&B group of the runs (default: <task>/<preset>)"""
+
+
+def log_kinds(kinds: tuple[str, ...]) -> tuple[str, ...]:
+    """The loggers that --log values ask for (csv is on unless "none" is given); one-line
+    ValueError for an unknown name or "none" beside tensorboard or wandb."""
+    valid = LogKind.__args__
+    bad = [k for k in kinds if k not in valid]
+    if bad:
+        raise ValueError(f"--log {bad[0]!r} is not a logger; valid: {', '.join(valid)}")
+    if "none" in kinds:
+        if set(kinds) - {"none", "csv"}:
+            raise ValueError(f"--log none cannot be combined with {', '.join(sorted(set(kinds) - {'none', 'csv'}))}")
+        return ()
+    return tuple(dict.fromkeys(kinds or ("csv",)))
 
 
 @dataclasses.dataclass
@@ -38,31 +69,48 @@ class PretrainConfig:
     """N CQL agents trained offline with different seeds (CQL official defaults)."""
 
     n_agents: int = 4
+    """CQL agents, pretrained together (the ensemble's N)"""
     epochs: int = 1000
+    """pretraining epochs"""
     steps_per_epoch: int = 1000
+    """gradient updates per epoch and agent"""
     batch_size: int = 256
+    """transitions per update"""
     hidden: tuple[int, ...] = (256, 256)
+    """hidden layer widths of the actor and critics"""
     min_q_weight: float = 5.0
+    """CQL's conservative penalty weight (alpha' without the Lagrange version)"""
     with_lagrange: bool = False
+    """tune the penalty weight by dual gradient descent (CQL-Lagrange)"""
     lagrange_threshold: float = 10.0
+    """CQL-Lagrange's target Q gap"""
     num_random: int = 10
+    """sampled actions per state in CQL's log-sum-exp"""
     bc_steps: int = 40_000
+    """updates whose actor loss is behaviour cloning before the CQL actor loss"""
     deterministic_backup: bool = True
+    """leave the entropy term out of the critic target (CQL's default)"""
     next_actions_at: Literal["obs", "next_obs"] = "obs"
     """where CQL scores the actions a' ~ pi(.|s'): at s (the references' estimator) or at s'"""
     actor_lr: float = 1e-4
+    """actor (and temperature) learning rate"""
     critic_lr: float = 3e-4
+    """critic learning rate"""
     eval_every: int = 50
+    """evaluate the agents after every k epochs and the last"""
     eval_episodes: int = 10
+    """episodes per evaluation (each agent's deterministic policy and the ensemble's)"""
     eval_on: Literal["auto", "device", "host"] = "auto"
     """where evaluations run: "device" on the training device between epochs; "host" on the
     host CPU in a worker thread during the next epoch (mujoco backend only); "auto" picks host
     beside an accelerator and device otherwise. Either way an evaluation's returns are written
     into its epoch's row when the next epoch ends"""
     ckpt_every: int = 50
+    """checkpoint after every k epochs and the last"""
     backend: Backend = DEFAULT_BACKEND
     """environment backend for evaluation"""
     seed: int = 0
+    """seed of the agents' initialisation, batches and evaluations"""
 
 
 @dataclasses.dataclass
@@ -72,21 +120,35 @@ class FinetuneConfig:
     betas: tuple[float, ...] = (0.1, 0.01, 0.001, 0.0)
     """uncertainty penalties; 0 is Off2OnRL; all betas x seeds run as one vmapped program"""
     seeds: int = 1
+    """seeds per beta"""
     epochs: int = 200
+    """fine-tuning epochs"""
     env_steps_per_epoch: int = 1000
+    """online environment steps collected per epoch and run"""
     updates_per_epoch: int = 1000
+    """gradient updates per epoch and run"""
     first_epoch_multiplier: int = 10
     """the first epoch runs this many times `updates_per_epoch` updates (official code)"""
     batch_size: int = 256
+    """transitions per update"""
     density_batch_size: int = 256
+    """offline and online transitions per density-ratio update"""
     sampling: Sampling = "balanced"
+    """replay: balanced (density-ratio priorities, Off2OnRL), uniform over both, or symmetric halves"""
     init_online_fraction: float = 0.5
+    """share of the replay's sampling mass the online data start with"""
     temperature: float = 5.0
+    """temperature of the density-ratio priorities"""
     target: Literal["member", "ensemble"] = "member"
+    """each member's own target Q (member) or the ensemble's mean target (ensemble)"""
     lr: float = 3e-4
+    """learning rate of actor, critics, temperature and density net"""
     gamma: float = 0.99
+    """discount"""
     tau: float = 5e-3
+    """target networks' soft-update rate"""
     init_alpha: float = 1.0
+    """initial SAC temperature"""
     online_capacity: int | None = None
     """online ring size (default: every online step of the run)"""
     eval_every: int = 1
@@ -100,9 +162,11 @@ class FinetuneConfig:
     accelerator trains (mujoco backend only); "auto" is train for sweeps of 16+ runs beside an
     accelerator with the mujoco backend, else collect (see `pipeline.eval_site`)"""
     ckpt_every: int = 10
+    """checkpoint after every k epochs and the last"""
     backend: Backend = DEFAULT_BACKEND
     """environment backend for collection and evaluation"""
     seed: int = 0
+    """base seed of the runs' random streams (each run folds its seed index into it)"""
 
 
 def preset(name: str) -> tuple[DataConfig, PretrainConfig, FinetuneConfig]:

@@ -6,8 +6,9 @@ from __future__ import annotations
 import dataclasses
 
 from upq_jax.checkpoint import write_json
-from upq_jax.data import Dataset, DatasetInfo, default_paths, resolve_dataset
+from upq_jax.data import Dataset, DatasetError, DatasetInfo, default_paths, resolve_dataset
 from upq_jax.data.generate import build_dataset, cache_mismatch
+from upq_jax.data.resolve import source_problem
 from upq_jax.pipeline.folder import Log
 from upq_jax.pipeline.settings import Stages
 
@@ -26,7 +27,16 @@ def resolve(st: Stages, log: Log = print) -> tuple[Dataset, DatasetInfo]:
              + [d.backend] * (d.backend != "mujoco"))
     cache = default_paths()["cache"] / "-".join(parts) if parts else None
     return resolve_dataset(st.task, dataset_path=d.dataset, cache_dir=cache, generate_fn=generate, log=log,
-                           cache_check=lambda path: cache_mismatch(st.task, path, d.size, d.backend, d.seed))
+                           cache_check=lambda path: cache_mismatch(st.task, path, d.size, d.backend, d.seed),
+                           source=d.source)
+
+
+def check_data(st: Stages) -> None:
+    """Refuse, before anything is written, data that `resolve` cannot find (a missing
+    --data.dataset, or a D4RL or Minari dataset asked for by --data.source and absent)."""
+    problem = source_problem(st.task, st.data.source, st.data.dataset)
+    if problem is not None:
+        raise DatasetError(problem)
 
 
 def stage_data(st: Stages, log: Log = print) -> tuple[Dataset, DatasetInfo]:

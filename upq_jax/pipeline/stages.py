@@ -27,7 +27,7 @@ from upq_jax.checkpoint import Checkpointer, write_json
 from upq_jax.data import Dataset, DatasetInfo
 from upq_jax.envs import make_env, normalized_score, parse_task
 from upq_jax.networks import AgentSpec
-from upq_jax.pipeline.datasets import data_fingerprint, stage_data
+from upq_jax.pipeline.datasets import check_data, data_fingerprint, stage_data
 from upq_jax.pipeline.folder import Log, file_stamp, prepare_out, record_config, record_device, stage_dir
 from upq_jax.pipeline.placement import eval_site, host_worker
 from upq_jax.pipeline.report import report
@@ -230,6 +230,7 @@ def stage_report(st: Stages, log: Log = print) -> dict:
 
 def run_all(st: Stages, upto: str = "report", ensemble: Path | None = None, log: Log = print) -> dict | None:
     """Run the stages in order up to `upto` ("data", "pretrain", "finetune" or "report")."""
+    check_data(st)
     prepare_out(st)
     dataset, info = stage_data(st, log)
     if upto == "data":
