@@ -23,8 +23,9 @@ the pipeline's default layout) and writes into --out (default experiments/result
   last 10 evaluations, averaged over seeds), ``score`` (the D4RL normalised score of
   ``return_mean``), the paper's Table 1 return and its normalised score, the online env steps,
   the dataset's source, whether the folder is comparable to the paper (the paper preset,
-  unchanged but for seeds and betas) and the device that ran it. The CQL row is the pretrained
-  agents' final evaluation (``seeds`` counts the agents; no online steps, no last-10 mean).
+  unchanged but for seeds and betas, on D4RL's data: `upq_jax.pipeline.report.comparable`) and
+  the device that ran it. The CQL row is the pretrained agents' final evaluation (``seeds``
+  counts the agents; no online steps, no last-10 mean).
 - table1.md: the same, as Table 1 (ours beside the paper's) and one line per cell ("-": not run),
   followed by the aggregate.
 - figure2.png: the paper's Figure 2, 12 panels (rows random / medium / medium-replay /
@@ -233,7 +234,8 @@ def to_markdown(rows: list[dict], agg: dict) -> str:
         lines.append(f"| {t} | " + " | ".join(cells) + " |")
     lines += ["", "## Every cell", "",
               f"last {LAST}: each seed's mean of its last {LAST} evaluations, averaged over seeds; normalised: "
-              "D4RL score of the final mean; comparable: the paper preset, unchanged but for seeds and betas.", "",
+              "D4RL score of the final mean; comparable: the paper preset, unchanged but for seeds and betas, "
+              "on D4RL's data.", "",
               "| task | method | seeds | final return | last 10 | normalised | paper | paper normalised | "
               "online env steps | data | comparable | device |", "|" + "---|" * 12]
     for r in rows:
@@ -253,6 +255,7 @@ def aggregate_markdown(agg: dict) -> list[str]:
         return lines + ["No task has every method yet."]
     runs = ", ".join(f"{m} {v['runs']}" for m, v in agg["methods"].items())
     lines += [f"Over the {agg['n_tasks']} of {len(TASKS)} tasks that have every method ({', '.join(agg['tasks'])}): "
+              f"{len(agg['comparable_tasks'])} of them comparable to the paper; "
               f"{agg['score']}; runs per task: {runs}. Stratified bootstrap {agg['confidence']:.0%} confidence "
               f"intervals ({agg['reps']} replications, seed {agg['bootstrap_seed']}), computed by rliable.", "",
               "| method | IQM [95% CI] | mean [95% CI] |", "|---|---|---|"]
@@ -301,6 +304,8 @@ def run_missing(tasks: list[str], results: Path, preset: str, seeds: int, betas:
 def write_outputs(results: Path, out: Path, preset: str, reps: int, seed: int) -> dict:
     rows, panels, scores = collect(results, preset)
     agg = aggregate(scores, reps, seed)
+    agg["comparable_tasks"] = [r["task"] for r in rows if r["method"] == "Off2OnRL" and r["task"] in agg["tasks"]
+                               and r["comparable"]]
     written = [write_atomic(out / "table1.csv", to_csv(rows)), write_atomic(out / "table1.md", to_markdown(rows, agg)),
                write_json(out / "aggregate.json", agg)]
     fig = plot_figure2(panels, out / "figure2.png")

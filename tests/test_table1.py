@@ -27,11 +27,11 @@ def _write(path, obj):
     path.write_text(json.dumps(obj))
 
 
-def fake_folder(folder, task, returns, agents, tidy=False, config=None):
+def fake_folder(folder, task, returns, agents, tidy=False, config=None, source="d4rl"):
     """A results folder as the pipeline writes it; returns [seeds, betas, evals] -> the runs' evaluations."""
     runs = [{"beta": b, "seed": s} for s in range(returns.shape[0]) for b in BETAS]
     _write(folder / "config.json", {"task": task, "preset": "paper", **(config or {})})
-    _write(folder / "dataset.json", {"task": task, "source": "generated"})
+    _write(folder / "dataset.json", {"task": task, "source": source})
     _write(folder / "pretrain" / "done.json", {"fingerprint": "p", "final_eval": {"return_agents": list(agents)}})
     if returns.shape[0] == 0:
         return
@@ -62,7 +62,7 @@ def fake_folder(folder, task, returns, agents, tidy=False, config=None):
 @pytest.fixture(scope="module")
 def results(tmp_path_factory):
     """hopper-medium-replay: 3 seeds (jsonl); walker2d-medium: 2 seeds (metrics.csv, the pipeline's
-    nested <task>/paper layout); halfcheetah-random: pretraining alone, a changed setting."""
+    nested <task>/paper layout); halfcheetah-random: pretraining alone, a changed setting, generated data."""
     root = tmp_path_factory.mktemp("results")
     rng = np.random.default_rng(0)
     data = {"hopper-medium-replay": (rng.uniform(500, 3500, (3, 4, N_EVALS)), rng.uniform(500, 1500, 4)),
@@ -71,7 +71,7 @@ def results(tmp_path_factory):
     fake_folder(root / "hopper-medium-replay", "hopper-medium-replay", *data["hopper-medium-replay"])
     fake_folder(root / "walker2d-medium" / "paper", "walker2d-medium", *data["walker2d-medium"], tidy=True)
     fake_folder(root / "halfcheetah-random", "halfcheetah-random", *data["halfcheetah-random"],
-                config={"pretrain": {"epochs": 3}})
+                config={"pretrain": {"epochs": 3}}, source="generated")
     out = root / "out"
     res = table1.write_outputs(root, out, "paper", reps=200, seed=0)
     with (out / "table1.csv").open() as f:
@@ -95,12 +95,13 @@ def test_csv_numbers_are_numpy_over_seeds(results):
             assert float(r["score"]) == pytest.approx(_score(task, final.mean()), abs=0.006)
             assert int(r["env_steps"]) == 1000 * (N_EVALS - 1)
             assert float(r["paper"]) == paper_value(task, r["method"])
-            assert r["dataset_source"] == "generated" and r["comparable"] == "False"  # only D4RL's data are
+            assert r["dataset_source"] == "d4rl" and r["comparable"] == "True"
         cql = by[(task, "CQL")]
         assert int(cql["seeds"]) == 4 and cql["last10_mean"] == "" and int(cql["env_steps"]) == 0
         assert float(cql["return_mean"]) == pytest.approx(agents.mean(), abs=0.006)
         assert float(cql["return_std"]) == pytest.approx(agents.std(ddof=1), abs=0.006)
-    assert by[("halfcheetah-random", "CQL")]["comparable"] == "False"
+    assert by[("halfcheetah-random", "CQL")]["comparable"] == "False"  # a changed setting, generated data
+    assert by[("halfcheetah-random", "CQL")]["dataset_source"] == "generated"
     assert by[("halfcheetah-random", "Off2OnRL")]["seeds"] == "0"
     missing = by[("walker2d-random", "UPQ b=0.01")]
     assert missing["seeds"] == "0" and missing["return_mean"] == "" and float(missing["paper"]) == 3190.8
@@ -110,12 +111,14 @@ def test_markdown_marks_missing_cells_and_reports_the_aggregate(results):
     md = (results["out"] / "table1.md").read_text()
     assert "| walker2d-random | - [372.2] | - [2706.1] | - [2224.1] | - [3190.8] | - [2759.2] |" in md
     assert "(n=3)" in md and "(n=2)" in md
-    assert "Over the 2 of 12 tasks that have every method (walker2d-medium, hopper-medium-replay)" in md
+    assert ("Over the 2 of 12 tasks that have every method (walker2d-medium, hopper-medium-replay): "
+            "2 of them comparable") in md
 
 
 def test_aggregate_iqm_and_mean_match_numpy_on_the_same_scores(results):
     agg = json.loads((results["out"] / "aggregate.json").read_text())
     assert agg == results["res"]["aggregate"] and agg["n_tasks"] == 2
+    assert agg.pop("comparable_tasks") == ["walker2d-medium", "hopper-medium-replay"]
     assert set(agg["tasks"]) == {"hopper-medium-replay", "walker2d-medium"}
     for m in METHODS:
         if m == "CQL":
