@@ -3,6 +3,7 @@ the D4RL task registry."""
 
 from upq_jax.envs.core import BACKENDS, DEFAULT_BACKEND, Env, EnvState, PendingStep, make_env
 from upq_jax.envs.registry import (
+    D4RL_RETURN_MEANS,
     D4RL_SIZES,
     DATASET_KINDS,
     ENV_DIMS,
@@ -19,6 +20,7 @@ from upq_jax.envs.registry import (
 __all__ = [
     "BACKENDS",
     "DEFAULT_BACKEND",
+    "D4RL_RETURN_MEANS",
     "D4RL_SIZES",
     "DATASET_KINDS",
     "ENV_DIMS",

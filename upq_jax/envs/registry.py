@@ -25,6 +25,15 @@ ENV_DIMS = {"halfcheetah": (17, 6), "hopper": (11, 3), "walker2d": (17, 6)}
 D4RL_SIZES = {"random": 1_000_000, "medium": 1_000_000, "expert": 1_000_000}
 REPLAY_SIZES = {"halfcheetah": 202_000, "hopper": 402_000, "walker2d": 302_000}
 
+# Per-episode return means of the D4RL v2 files (TFDS catalog and Decision Transformer's
+# preprocessing of the same files; experiments/results/d4rl_stats.md has the sources); the
+# generated datasets are compared with these. No figure is published for random / medium-expert.
+D4RL_RETURN_MEANS = {
+    "halfcheetah-medium": 4770.33, "hopper-medium": 1422.06, "walker2d-medium": 2852.09,
+    "halfcheetah-medium-replay": 3093.29, "hopper-medium-replay": 467.30, "walker2d-medium-replay": 682.70,
+    "halfcheetah-expert": 10656.43, "hopper-expert": 3511.36, "walker2d-expert": 4920.51,
+}
+
 _VALID = ENV_NAMES + tuple(f"{e}-{k}" for e in ENV_NAMES for k in DATASET_KINDS)
 
 
