@@ -232,7 +232,10 @@ def to_markdown(rows: list[dict], agg: dict) -> str:
             ours = "-" if not r["seeds"] else f"{r['return_mean']:.1f} +- {_num(r['return_std'])} (n={r['seeds']})"
             cells.append(f"{ours} [{_num(r['paper'])}]")
         lines.append(f"| {t} | " + " | ".join(cells) + " |")
-    lines += ["", "## Every cell", "",
+    ran = [t for t in tasks if by[(t, "CQL")]["comparable"] is not None]
+    same = [t for t in ran if by[(t, "CQL")]["comparable"]]
+    lines += ["", f"Tasks with results: {len(ran)} of {len(tasks)}; comparable to the paper: {len(same)}"
+              + (f" ({', '.join(same)})." if same else "."), "", "## Every cell", "",
               f"last {LAST}: each seed's mean of its last {LAST} evaluations, averaged over seeds; normalised: "
               "D4RL score of the final mean; comparable: the paper preset, unchanged but for seeds and betas, "
               "on D4RL's data.", "",

@@ -111,6 +111,7 @@ def test_markdown_marks_missing_cells_and_reports_the_aggregate(results):
     md = (results["out"] / "table1.md").read_text()
     assert "| walker2d-random | - [372.2] | - [2706.1] | - [2224.1] | - [3190.8] | - [2759.2] |" in md
     assert "(n=3)" in md and "(n=2)" in md
+    assert "Tasks with results: 3 of 12; comparable to the paper: 2 (walker2d-medium, hopper-medium-replay)." in md
     assert ("Over the 2 of 12 tasks that have every method (walker2d-medium, hopper-medium-replay): "
             "2 of them comparable") in md
 
