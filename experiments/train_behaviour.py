@@ -9,7 +9,7 @@ hopper 402k, walker2d 302k env steps); then, as docs/datasets.md states:
   seed          = the run whose replay buffer (all N steps) has the per-episode return mean
                   closest to D4RL's medium-replay mean;
   medium-replay = that run's whole buffer, kept as a replay record (float16 actions and episode
-                  starts; `upq_jax.data.generate.replay_record`) -> <env>-replay.npz;
+                  starts; `upq_jax.data.replay_record`) -> <env>-replay.npz;
   medium        = of that run's actor snapshots at steps in [N/2, N], the one whose return over
                   `--medium-episodes` episodes sampled as the data are (stochastic) is closest to
                   D4RL's medium mean -> <env>-medium.msgpack.
@@ -38,7 +38,7 @@ from upq_jax import pytree
 from upq_jax.agents import sac
 from upq_jax.checkpoint import write_atomic
 from upq_jax.data import episode_returns_from_rows
-from upq_jax.data.generate.replay_record import from_stream, save_record
+from upq_jax.data.replay_record import from_stream, save_record
 from upq_jax.data.policies import policy_dir, save_policy
 from upq_jax.distributions import tanh_gaussian_sample
 from upq_jax.envs import D4RL_RETURN_MEANS, ENV_NAMES, REPLAY_SIZES, make_env, normalized_score

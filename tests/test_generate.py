@@ -9,7 +9,6 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from upq_jax import pytree
 from upq_jax.bench import bench_generate
 from upq_jax.data import d4rl_filename, describe, read_d4rl, to_transitions, write_d4rl
 from upq_jax.data.generate import (
@@ -17,7 +16,6 @@ from upq_jax.data.generate import (
     cache_mismatch,
     default_num_envs,
     effective_num_envs,
-    replay_boundaries,
 )
 from upq_jax.data.policies import (
     POLICY_DIR_ENV,
@@ -25,15 +23,15 @@ from upq_jax.data.policies import (
     file_sha256,
     load_policy,
     policy_path,
+    replay_record_path,
     save_policy,
 )
-from upq_jax.distributions import tanh_gaussian_log_prob
+from upq_jax.data.replay_record import from_stream, save_record
 from upq_jax.envs import dataset_size, make_env
 from upq_jax.envs.spec import SPECS
 from upq_jax.networks import AgentSpec
 
 HIDDEN = (16, 16)
-SNAPSHOT_STEPS, FINAL_STEPS = [0, 100, 300], 600
 KEYS = {
     "observations", "actions", "next_observations", "rewards", "terminals", "timeouts",
     "infos/action_log_probs", "infos/qpos", "infos/qvel",
@@ -59,10 +57,25 @@ def policies(tmp_path_factory):
                 {"env_steps": 1000, "eval_return": 1000.0})
     save_policy(folder, "hopper", "expert", spec, _actor(spec, 2, -2.0),
                 {"env_steps": 5000, "eval_return": 3000.0})
-    snaps = pytree.stack([_actor(spec, 10 + k, -0.5 - 0.5 * k) for k in range(3)])
-    save_policy(folder, "hopper", "replay", spec, jax.tree.map(np.asarray, snaps),
-                {"snapshot_steps": SNAPSHOT_STEPS, "final_steps": FINAL_STEPS})
+    save_record(replay_record_path("hopper", folder), _random_record(600))
     return folder
+
+
+def _random_record(steps):
+    """A replay record of `steps` float16 random actions in one hopper env (auto-reset), as a
+    behaviour run records its buffer."""
+    env = make_env("hopper", "mujoco")
+    actions = jax.random.uniform(jax.random.key(3), (steps, 1, 3), minval=-1, maxval=1).astype(jnp.float16)
+
+    def body(state, a):
+        before = env.qpos_qvel(state)
+        state, tr = env.step(state, a.astype(jnp.float32))
+        return state, (tr, before)
+
+    _, (tr, (qpos, qvel)) = jax.jit(lambda s: jax.lax.scan(body, s, actions))(env.reset(jax.random.key(4), 1))
+    tr, qpos, qvel = jax.tree.map(lambda x: np.asarray(x)[:, 0], (tr, qpos, qvel))
+    return from_stream("hopper", tr.action, tr.obs, tr.reward, tr.terminated, tr.truncated, qpos, qvel,
+                       {"env_steps": steps, "seed": 0})
 
 
 @pytest.fixture(scope="module")
@@ -91,9 +104,6 @@ def test_policy_file_roundtrip_float16(policies):
     assert (meta["obs_dim"], meta["action_dim"], meta["hidden"]) == (11, 3, list(HIDDEN))
     assert meta["env_steps"] == 1000 and meta["eval_return"] == 1000.0
     assert meta["sha256"] == file_sha256(policy_path("hopper", "medium", policies))
-    _, snaps, rmeta = load_policy("hopper", "medium-replay", policies)
-    assert jax.tree.leaves(snaps)[0].shape[0] == 3
-    assert rmeta["snapshot_steps"] == SNAPSHOT_STEPS and rmeta["final_steps"] == FINAL_STEPS
     _, rparams, r = load_policy("hopper", "random")
     assert r["hidden"] == [256, 256] and r["path"] == "" and len(r["sha256"]) == 64
     assert r["sha256"] == load_policy("hopper", "random")[2]["sha256"]
@@ -107,10 +117,8 @@ def test_save_policy_validates(tmp_path):
     with pytest.raises(ValueError, match="dims"):
         save_policy(tmp_path, "walker2d", "medium", spec, params,
                     {"env_steps": 1, "eval_return": 0})
-    stacked = pytree.stack([params, params])
-    with pytest.raises(ValueError, match="snapshot_steps"):
-        save_policy(tmp_path, "hopper", "replay", spec, stacked,
-                    {"snapshot_steps": [0, 5, 9], "final_steps": 10})
+    with pytest.raises(ValueError, match="unknown policy level 'replay'"):
+        save_policy(tmp_path, "hopper", "replay", spec, params, {"env_steps": 1, "eval_return": 0})
     assert not list(tmp_path.iterdir())
 
 
@@ -121,7 +129,7 @@ def test_missing_policy_is_one_clear_line(tmp_path, monkeypatch):
     assert "\n" not in msg and str(tmp_path / "walker2d-expert.msgpack") in msg
     assert "python experiments/train_behaviour.py --env walker2d" in msg
     monkeypatch.setenv(POLICY_DIR_ENV, str(tmp_path))
-    with pytest.raises(PolicyNotFoundError, match="hopper-replay.msgpack"):
+    with pytest.raises(PolicyNotFoundError, match="hopper-replay.npz: no replay record for hopper"):
         build_dataset("hopper-medium-replay", tmp_path / "x.hdf5", size=100, **QUIET)
     assert not (tmp_path / "x.hdf5").exists()
 
@@ -237,37 +245,32 @@ def test_deterministic_for_a_seed(policies, tmp_path):
     assert not np.array_equal(a["actions"], c["actions"])
 
 
-def test_medium_replay_follows_snapshot_schedule(policies, tmp_path):
+def test_medium_replay_is_the_recorded_buffer(policies, tmp_path):
+    """medium-replay re-simulates the replay record: the buffer's own rows, in training order, the
+    same whatever backend or seed is asked for; a prefix for a smaller size."""
     path = tmp_path / "hopper_medium_replay-v2.hdf5"
-    build_dataset("hopper-medium-replay", path, size=1200, num_envs=4, policy_dir=policies, **QUIET)
+    build_dataset("hopper-medium-replay", path, policy_dir=policies, **QUIET)
     rows, meta = read_d4rl(path)
-    # shares 100/600, 200/600, 300/600 of 1200 rows, in training order
-    assert list(meta["snapshot_counts"]) == [200, 400, 600]
-    assert list(meta["snapshot_steps"]) == SNAPSHOT_STEPS and meta["final_steps"] == FINAL_STEPS
-    assert meta["policy_level"] == "replay"
-    k = rows["infos/policy_index"]
-    assert np.bincount(k).tolist() == [200, 400, 600] and (np.diff(k) >= 0).all()
-    # each row's log-prob is that of its snapshot (stream 0 switches 0 -> 1 at row 200)
-    spec, snaps, _ = load_policy("hopper", "replay", policies)
-    a = rows["actions"]
-    ok = np.abs(a).max(axis=1) < 0.99  # atanh is well conditioned there
-    logps = []
-    for j in range(3):
-        mu, log_std = spec.actor_apply(pytree.index(snaps, j), jnp.asarray(rows["observations"]))
-        logps.append(np.asarray(tanh_gaussian_log_prob(jnp.asarray(a), mu, jnp.exp(log_std))))
-    logps = np.stack(logps, 1)
-    stored = rows["infos/action_log_probs"]
-    np.testing.assert_allclose(logps[np.arange(len(k)), k][ok], stored[ok], atol=2e-3)
-    assert (np.abs(logps - stored[:, None]).argmin(axis=1)[ok] == k[ok]).mean() > 0.99
-    assert ok.mean() > 0.5
+    rec = _random_record(600)
+    assert meta["policy_level"] == "replay" and meta["size"] == 600 and meta["num_envs"] == 1
+    assert meta["policy_sha256"] == file_sha256(replay_record_path("hopper", policies))
+    np.testing.assert_array_equal(rows["actions"], rec.actions.astype(np.float32))
+    ends = np.flatnonzero(rows["terminals"] | rows["timeouts"])
+    np.testing.assert_array_equal(np.concatenate([[0], ends[:-1] + 1]), rec.starts)
+    assert ends[-1] == 599 and "infos/action_log_probs" not in rows
+    small = tmp_path / "small.hdf5"
+    build_dataset("hopper-medium-replay", small, size=250, seed=3, policy_dir=policies,
+                  **{**QUIET, "backend": "mjx"})
+    part, pmeta = read_d4rl(small)
+    assert pmeta["backend"] == "mujoco" and len(part["rewards"]) == 250
+    np.testing.assert_array_equal(part["observations"], rows["observations"][:250])
+    with pytest.raises(ValueError, match="holds 600 steps; asked for 601"):
+        build_dataset("hopper-medium-replay", tmp_path / "big.hdf5", size=601, policy_dir=policies, **QUIET)
     d = describe(path)
-    assert d["transitions"] == 1200 and d["kind"] == "medium-replay"
+    assert d["transitions"] == 600 and d["kind"] == "medium-replay"
 
 
-def test_replay_boundaries():
-    assert replay_boundaries([0, 100, 300], 600, 1200).tolist() == [0, 200, 600, 1200]
-    # the lead's script takes the last snapshot at the medium point: it generates nothing
-    assert replay_boundaries([0, 10, 20], 20, 100).tolist() == [0, 50, 100, 100]
+def test_dataset_sizes():
     assert dataset_size("hopper", "medium-replay") == 402_000
     assert dataset_size("walker2d", "medium-expert") == 2_000_000
     assert default_num_envs(1_000_000) == 1000 and default_num_envs(202_000) == 202

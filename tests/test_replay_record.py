@@ -7,7 +7,7 @@ import pytest
 
 from upq_jax import pytree
 from upq_jax.agents import sac
-from upq_jax.data.generate.replay_record import from_stream, load_record, resimulate, save_record
+from upq_jax.data.replay_record import from_stream, load_record, resimulate, save_record
 from upq_jax.envs import make_env
 from upq_jax.networks import AgentSpec
 from upq_jax.replay import density

@@ -10,7 +10,7 @@ import pytest
 from scripts import ROOT
 
 from upq_jax.data import episode_returns_from_rows
-from upq_jax.data.generate.replay_record import load_record, resimulate
+from upq_jax.data.replay_record import load_record, resimulate
 from upq_jax.data.policies import load_policy
 
 TINY = ["--env", "hopper", "--steps", "90", "--epoch-steps", "30", "--seeds", "2", "--batch", "16",

@@ -7,9 +7,9 @@ from pi(.|s) and `num_random` from pi(.|s') minus Q at the dataset actions, weig
 are scored at s, Q(s, a') - log pi(a'|s'), as the official CQL code, young-geng's JAX CQL and
 CORL all do (`next_actions_at="obs"`, the default): an importance-sampled proposal for the
 logsumexp at s. `next_actions_at="next_obs"` scores them at s' instead (mixing another state's
-Q into s's logsumexp; kept for comparison with ensembles pretrained that way). The policy is behaviour-cloned for the first
-`bc_steps` updates (official `policy_eval_start`), and the backup is deterministic (no
-entropy term in the target) unless `deterministic_backup=False`.
+Q into s's logsumexp; kept for comparison with ensembles pretrained that way). The policy is
+behaviour-cloned for the first `bc_steps` updates (official `policy_eval_start`), and the
+backup is deterministic (no entropy term in the target) unless `deterministic_backup=False`.
 """
 
 from __future__ import annotations

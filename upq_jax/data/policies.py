@@ -8,13 +8,9 @@ explicitly:
     A flax `Actor` param dict for ``AgentSpec(obs_dim, action_dim, hidden)``, stored as float16
     (loading returns float32). meta: env, level, hidden, obs_dim, action_dim, env_steps (SAC env
     steps trained), eval_return, dtype="float16", plus whatever the trainer adds.
-``<env>-replay.msgpack``
-    The medium-replay recipe: K actor snapshots of the run that produced the medium policy,
-    stacked on a leading axis ``[K, ...]`` (float16). meta as above plus snapshot_steps
-    ``[s_0=0, s_1, ..., s_{K-1}]`` (env steps at which each snapshot was taken, increasing) and
-    final_steps (env steps at the medium point, >= s_{K-1}). Snapshot k generated the
-    (s_{k+1} - s_k) transitions after it (the last one final_steps - s_{K-1}); generation scales
-    these counts to the D4RL size (see `upq_jax.data.generate`).
+``<env>-replay.npz``
+    The medium-replay recipe: the replay record of the behaviour run that produced the medium
+    policy (its float16 actions and episode starts; `upq_jax.data.replay_record`).
 random
     No file: ``AgentSpec(obs_dim, action_dim, RANDOM_HIDDEN).init_actor(key(RANDOM_SEED))``
     with hidden (256, 256) and seed 0; its "sha256" is `params_sha256` of those parameters.
@@ -29,19 +25,20 @@ import os
 from pathlib import Path
 from typing import Any
 
+import jax
 import numpy as np
 
 from upq_jax.checkpoint import load_params, save_params
+from upq_jax.data.replay_record import ReplayRecord, load_record
 from upq_jax.envs import ENV_NAMES, env_dims, parse_task
 from upq_jax.networks import AgentSpec
 
 POLICY_DIR_ENV = "UPQ_JAX_POLICY_DIR"
-LEVELS = ("random", "medium", "expert", "replay")
-FILE_LEVELS = ("medium", "expert", "replay")
+LEVELS = ("random", "medium", "expert")
+FILE_LEVELS = ("medium", "expert")
 RANDOM_SEED = 0
 RANDOM_HIDDEN = (256, 256)
 STORED_DTYPE = "float16"
-_ALIASES = {"medium-replay": "replay", "medium_replay": "replay"}
 
 
 class PolicyNotFoundError(FileNotFoundError):
@@ -57,7 +54,6 @@ def policy_dir(directory: str | os.PathLike | None = None) -> Path:
 
 
 def _level(level: str) -> str:
-    level = _ALIASES.get(level, level)
     if level not in LEVELS:
         raise ValueError(f"unknown policy level {level!r}; valid: {', '.join(LEVELS)}")
     return level
@@ -89,8 +85,6 @@ def file_sha256(path: str | os.PathLike) -> str:
 
 def params_sha256(params) -> str:
     """sha256 of a param tree's float32 bytes in tree order (identifies file-less policies)."""
-    import jax
-
     h = hashlib.sha256()
     for x in jax.tree.leaves(params):
         h.update(np.ascontiguousarray(np.asarray(x, np.float32)).tobytes())
@@ -100,8 +94,6 @@ def params_sha256(params) -> str:
 
 def _check_shapes(spec, params, leading: tuple[int, ...], where: str) -> None:
     """params must have exactly the structure and shapes of spec.init_actor (after `leading`)."""
-    import jax
-
     want = jax.eval_shape(spec.init_actor, jax.random.key(0))
     want_leaves, want_def = jax.tree.flatten(want)
     have_leaves, have_def = jax.tree.flatten(params)
@@ -116,16 +108,6 @@ def _check_shapes(spec, params, leading: tuple[int, ...], where: str) -> None:
             )
 
 
-def _check_schedule(snapshot_steps, final_steps, k: int, where: str) -> None:
-    s = [int(x) for x in snapshot_steps]
-    if len(s) != k:
-        raise ValueError(f"{where}: {len(s)} snapshot_steps for {k} stacked snapshots")
-    if not s or s[0] != 0 or any(b <= a for a, b in zip(s, s[1:], strict=False)):
-        raise ValueError(f"{where}: snapshot_steps must start at 0 and increase, got {s}")
-    if int(final_steps) < s[-1] or int(final_steps) <= 0:
-        raise ValueError(f"{where}: final_steps={final_steps} must be > 0 and >= {s[-1]}")
-
-
 def save_policy(
     directory: str | os.PathLike | None,
     env: str,
@@ -136,13 +118,10 @@ def save_policy(
 ) -> Path:
     """Write ``<directory>/<env>-<level>.msgpack`` atomically (params cast to float16).
 
-    spec: the `AgentSpec` of the actor; params: its param dict (level "replay": K snapshots
-    stacked on axis 0). meta must hold env_steps and eval_return (medium/expert) or
-    snapshot_steps and final_steps (replay); env, level, hidden, obs_dim, action_dim and dtype
-    are filled in (other keys are kept). Returns the path.
+    spec: the `AgentSpec` of the actor; params: its param dict. meta must hold env_steps and
+    eval_return; env, level, hidden, obs_dim, action_dim and dtype are filled in (other keys are
+    kept). Returns the path.
     """
-    import jax
-
     level, env_name = _level(level), _env_name(env)
     path = policy_path(env_name, level, policy_dir(directory))
     where = os.fspath(path)
@@ -154,22 +133,10 @@ def save_policy(
         )
     meta = dict(meta or {})
     params = jax.tree.map(lambda x: np.asarray(x, np.float32), params)
-    if level == "replay":
-        k = int(np.shape(jax.tree.leaves(params)[0])[0])
-        _check_shapes(spec, params, (k,), where)
-        for key in ("snapshot_steps", "final_steps"):
-            if key not in meta:
-                raise ValueError(f"{where}: replay meta needs {key!r}")
-        _check_schedule(meta["snapshot_steps"], meta["final_steps"], k, where)
-        meta["snapshot_steps"] = [int(x) for x in meta["snapshot_steps"]]
-        meta["final_steps"] = int(meta["final_steps"])
-        meta.setdefault("env_steps", meta["final_steps"])
-        meta["num_snapshots"] = k
-    else:
-        _check_shapes(spec, params, (), where)
-        for key in ("env_steps", "eval_return"):
-            if key not in meta:
-                raise ValueError(f"{where}: {level} meta needs {key!r}")
+    _check_shapes(spec, params, (), where)
+    for key in ("env_steps", "eval_return"):
+        if key not in meta:
+            raise ValueError(f"{where}: {level} meta needs {key!r}")
     half = jax.tree.map(lambda x: x.astype(np.float16), params)
     if not all(np.isfinite(x).all() for x in jax.tree.leaves(half)):
         raise ValueError(f"{where}: parameters overflow float16")
@@ -186,8 +153,6 @@ def save_policy(
 
 def random_policy(env: str):
     """(AgentSpec, float32 params, meta) of the random-level policy (no file)."""
-    import jax
-
     env_name = _env_name(env)
     spec = AgentSpec(*env_dims(env_name), RANDOM_HIDDEN)
     params = jax.tree.map(np.asarray, spec.init_actor(jax.random.key(RANDOM_SEED)))
@@ -208,8 +173,6 @@ def load_policy(env: str, level: str, directory: str | os.PathLike | None = None
     """-> (AgentSpec, params (float32 numpy), meta). meta also gets "path" ("" for random) and
     "sha256" (of the file; of the parameters for random). A missing file raises
     `PolicyNotFoundError` with a one-line fix."""
-    import jax
-
     level, env_name = _level(level), _env_name(env)
     if level == "random":
         spec, params, meta = random_policy(env_name)
@@ -232,20 +195,35 @@ def load_policy(env: str, level: str, directory: str | os.PathLike | None = None
     if (spec.obs_dim, spec.action_dim) != env_dims(env_name):
         raise ValueError(f"{where}: dims {(spec.obs_dim, spec.action_dim)} do not match {env_name}")
     params = jax.tree.map(lambda x: np.asarray(x, np.float32), params)
-    if level == "replay":
-        k = int(np.shape(jax.tree.leaves(params)[0])[0])
-        _check_shapes(spec, params, (k,), where)
-        _check_schedule(meta.get("snapshot_steps", []), meta.get("final_steps", 0), k, where)
-    else:
-        _check_shapes(spec, params, (), where)
+    _check_shapes(spec, params, (), where)
     return spec, params, {**meta, "path": where, "sha256": file_sha256(path)}
 
 
+def replay_record_path(env: str, directory: str | os.PathLike | None = None) -> Path:
+    """``<policy folder>/<env>-replay.npz``, the medium-replay recipe's record."""
+    return policy_dir(directory) / f"{_env_name(env)}-replay.npz"
+
+
+def load_replay_record(env: str, directory: str | os.PathLike | None = None) -> tuple[ReplayRecord, str]:
+    """(the environment's replay record, its file's sha256); a missing file raises
+    `PolicyNotFoundError` with a one-line fix."""
+    path = replay_record_path(env, directory)
+    if not path.is_file():
+        raise PolicyNotFoundError(
+            f"{path}: no replay record for {_env_name(env)}; make it with"
+            f" `python experiments/train_behaviour.py --env {_env_name(env)}`"
+            f" (or point ${POLICY_DIR_ENV} at a folder holding {path.name})"
+        )
+    return load_record(path), file_sha256(path)
+
+
 def available_policies(directory: str | os.PathLike | None = None) -> dict[str, list[str]]:
-    """{env: [levels with a file]} in the policy folder (random is always available)."""
+    """{env: [levels with a file]} in the policy folder (random is always available; "replay"
+    where the replay record exists)."""
     folder = policy_dir(directory)
     return {
         e: ["random"] + [lv for lv in FILE_LEVELS if (folder / f"{e}-{lv}.msgpack").is_file()]
+        + ["replay"] * replay_record_path(e, folder).is_file()
         for e in ENV_NAMES
     }
 
@@ -261,9 +239,11 @@ __all__ = [
     "file_sha256",
     "params_sha256",
     "load_policy",
+    "load_replay_record",
     "policy_dir",
     "policy_filename",
     "policy_path",
     "random_policy",
+    "replay_record_path",
     "save_policy",
 ]

@@ -3,7 +3,7 @@ D4RL's recipes (`recipes`: random, medium, expert, medium-replay, medium-expert)
 of a cached file against what would be generated now (`cache`)."""
 
 from upq_jax.data.generate.cache import cache_mismatch
-from upq_jax.data.generate.recipes import build_dataset, generate_arrays, replay_boundaries
+from upq_jax.data.generate.recipes import build_dataset, generate_arrays
 from upq_jax.data.generate.rollout import default_num_envs, effective_num_envs
 
 __all__ = [
@@ -12,5 +12,4 @@ __all__ = [
     "default_num_envs",
     "effective_num_envs",
     "generate_arrays",
-    "replay_boundaries",
 ]

@@ -11,7 +11,7 @@ import h5py
 import numpy as np
 
 from upq_jax.data.generate.rollout import effective_num_envs
-from upq_jax.data.policies import PolicyNotFoundError, load_policy
+from upq_jax.data.policies import PolicyNotFoundError, load_policy, load_replay_record
 from upq_jax.envs import D4RL_SIZES, dataset_size, parse_task
 
 KIND_LEVEL = {"random": "random", "medium": "medium", "expert": "expert", "medium-replay": "replay"}
@@ -33,6 +33,10 @@ def read_metadata(path: Path) -> dict[str, Any]:
 
 
 def expected_meta(env_name, kind, size, backend, seed, num_envs, policy_dir) -> dict[str, Any]:
+    if kind == "medium-replay":  # the re-simulated buffer: C MuJoCo on the host, one stream
+        record, sha = load_replay_record(env_name, policy_dir)
+        return {"generator": GENERATOR, "env_name": env_name, "kind": kind, "size": int(size or record.steps),
+                "seed": int(seed), "backend": "mujoco", "num_envs": 1, "policy_sha256": sha}
     size = int(size or dataset_size(env_name, kind))
     _, _, pmeta = load_policy(env_name, KIND_LEVEL[kind], policy_dir)
     return {

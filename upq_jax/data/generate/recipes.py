@@ -1,29 +1,24 @@
-"""D4RL-style dataset recipes from the committed behaviour policies (no training here).
+"""D4RL's dataset recipes from the committed behaviour policies (no training here).
 
-Recipe (D4RL's, with the policies of `upq_jax.data.policies`), every policy sampled stochastically:
-random = a randomly initialised actor; medium / expert = the early-stopped / fully trained SAC
-actor; medium-replay = the SAC run's actor snapshots, snapshot k generating its scaled share
-(s_{k+1} - s_k) / final_steps of the transitions, in training order; medium-expert = the
-medium dataset followed by the expert dataset (each of `size`, i.e. 2 x 1M by default).
-
-Collection: E parallel envs (auto-reset) step in lock-step inside a jitted `lax.scan` over a
-chunk of steps (one call per chunk); each env's stream of T = ceil(size / E) steps is stored
-contiguously (env-major, so episodes are contiguous as in D4RL) and the flat stream is cut to
-exactly `size` rows. A stream's last row is marked a time-out unless it terminates (the
-stream is cut there); time-limit ends (1000 steps) are time-outs as in D4RL. For medium-replay
-the flat env-major stream plays the role of the SAC replay buffer: position g = e * T + t uses
-the snapshot whose scaled interval holds g, so the file is in training order.
+random = a randomly initialised actor; medium / expert = the medium / fully trained SAC actor
+(docs/datasets.md says how each was chosen), sampled stochastically by `rollout` (E parallel
+envs, each stream stored contiguously, cut to exactly `size` rows); medium-replay = the whole
+replay buffer of the SAC run behind the medium policy, re-simulated from its replay record
+(`upq_jax.data.replay_record`), in training order, with that run's cut episodes (rlkit's path
+collector started fresh episodes at every epoch); medium-expert = the medium dataset followed by
+the expert dataset (each of `size`, i.e. 2 x 1M by default). Time-limit ends are time-outs as in
+D4RL.
 
 infos/qpos and infos/qvel (float64) are the state behind each observation: with the mujoco
 backend its exact C MuJoCo state, so `Env.reset_to(qpos, qvel)` + `step` re-simulates a row
-bit-for-bit; with mjx its float32 state (re-simulating then also depends on the solver's warm
-start). infos/action_log_probs is log pi(a|s) of the behaviour policy; medium-replay adds
-infos/policy_index (the snapshot of each row).
+bit-for-bit; with mjx its float32 state. infos/action_log_probs is log pi(a|s) of the behaviour
+policy (not recorded for medium-replay).
 
 Randomness: a seed fixes env resets (key folded with the kind) and every action (key folded
 with the step index), so a build is deterministic for (task, size, seed, backend, num_envs),
 whatever chunk_steps (checked on CPU; on a GPU, MJX's scatter-adds may differ in the last bits
-between runs unless XLA_FLAGS=--xla_gpu_deterministic_ops=true).
+between runs unless XLA_FLAGS=--xla_gpu_deterministic_ops=true). medium-replay is the same on
+every machine.
 """
 
 from __future__ import annotations
@@ -32,7 +27,7 @@ import math
 import os
 import time
 import zlib
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -42,18 +37,10 @@ import numpy as np
 from upq_jax.data.d4rl import d4rl_filename, read_d4rl, write_d4rl
 from upq_jax.data.generate.cache import GENERATOR, KIND_LEVEL, expected_meta, medium_expert_sha, read_metadata
 from upq_jax.data.generate.rollout import effective_num_envs, rollout
-from upq_jax.data.policies import load_policy
+from upq_jax.data.policies import load_policy, load_replay_record, replay_record_path
+from upq_jax.data.replay_record import resimulate
 from upq_jax.envs import D4RL_SIZES, DEFAULT_BACKEND, dataset_size, make_env, parse_task
 from upq_jax.version import __version__
-
-
-def replay_boundaries(snapshot_steps: Sequence[int], final_steps: int, size: int) -> np.ndarray:
-    """Flat positions [K + 1] where snapshot k's rows start (the last entry is `size`):
-    round(s_k / final_steps * size), so snapshot k gets its (s_{k+1} - s_k) share."""
-    s = np.asarray(list(snapshot_steps) + [final_steps], np.float64)
-    b = np.rint(s / float(final_steps) * size).astype(np.int64)
-    b[0], b[-1] = 0, size
-    return b
 
 
 def _kind_key(seed: int, kind: str) -> jax.Array:
@@ -75,6 +62,8 @@ def generate_arrays(
     medium-replay dataset, in memory."""
     if kind not in KIND_LEVEL:
         raise ValueError(f"generate_arrays makes {', '.join(KIND_LEVEL)}; got {kind!r}")
+    if kind == "medium-replay":
+        return _medium_replay(env_name, size, seed, policy_dir)
     size = int(size or dataset_size(env_name, kind))
     if size <= 0:
         raise ValueError(f"size must be positive, got {size}")
@@ -82,11 +71,8 @@ def generate_arrays(
     level = KIND_LEVEL[kind]
     spec, params, pmeta = load_policy(env_name, level, policy_dir)
     env = make_env(env_name, backend)
-    boundaries = None
-    if level == "replay":
-        boundaries = replay_boundaries(pmeta["snapshot_steps"], pmeta["final_steps"], size)
-    rows, timing = rollout(env, spec, params, boundaries, size, num_envs, _kind_key(seed, kind),
-                            chunk_steps, progress, f"{env_name}-{kind}")
+    rows, timing = rollout(env, spec, params, size, num_envs, _kind_key(seed, kind), chunk_steps, progress,
+                           f"{env_name}-{kind}")
     meta: dict[str, Any] = {
         "generator": GENERATOR,
         "generator_version": __version__,
@@ -111,11 +97,27 @@ def generate_arrays(
         meta["policy_eval_return"] = float(pmeta["eval_return"])
     if pmeta.get("stand_in"):
         meta["policy_stand_in"] = True  # random weights standing in for a trained policy
-    if boundaries is not None:
-        meta["snapshot_steps"] = [int(s) for s in pmeta["snapshot_steps"]]
-        meta["final_steps"] = int(pmeta["final_steps"])
-        meta["snapshot_counts"] = np.diff(boundaries).astype(np.int64).tolist()
     meta["_timing"] = timing
+    return rows, meta
+
+
+def _medium_replay(env_name: str, size: int | None, seed: int, policy_dir) -> tuple[dict, dict[str, Any]]:
+    """The behaviour run's replay buffer (its first `size` steps; default all), re-simulated from
+    its record on the host with C MuJoCo: the same rows on every machine, whatever the backend."""
+    record, sha = load_replay_record(env_name, policy_dir)
+    t0 = time.perf_counter()
+    rows = resimulate(record, size)
+    seconds = time.perf_counter() - t0
+    n = len(rows["rewards"])
+    meta: dict[str, Any] = {
+        "generator": GENERATOR, "generator_version": __version__, "task": f"{env_name}-medium-replay",
+        "env_name": env_name, "kind": "medium-replay", "backend": "mujoco", "seed": int(seed), "size": n,
+        "num_envs": 1, "steps_per_env": n, "policy_level": "replay",
+        "policy_file": replay_record_path(env_name, policy_dir).name, "policy_sha256": sha,
+        "policy_env_steps": int(record.meta.get("env_steps", record.steps)), "policy_sampling": "stochastic",
+        "algorithm": "SAC", "record_seed": int(record.meta.get("seed", 0)),
+        "_timing": {"first_chunk_s": 0.0, "first_chunk_rows": 0, "collect_s": seconds, "collected_rows": n},
+    }
     return rows, meta
 
 

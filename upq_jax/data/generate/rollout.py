@@ -46,30 +46,23 @@ def _exact_state(env) -> bool:
     return env.backend == "mujoco" and hasattr(env.impl, "qpos_qvel_f64")
 
 
-def _chunk_fn(env, spec, num_envs: int, chunk: int, per_env: bool) -> Callable:
-    """jit((state, params [K, ...], act_key, t0, idx [chunk, E]) -> (state, rows [chunk, E, ...])).
-
-    per_env: actions from snapshot idx[t, e] per env (params gathered per step); otherwise
-    params[0] for every env.
-    """
-    cache_key = (env, spec, num_envs, chunk, per_env)
+def _chunk_fn(env, spec, num_envs: int, chunk: int) -> Callable:
+    """jit((state, params, act_key, t0) -> (state, rows [chunk, E, ...])): `chunk` steps of the
+    policy `params`, actions sampled with keys folded from the global step index."""
+    cache_key = (env, spec, num_envs, chunk)
     if cache_key in _FNS:
         return _FNS[cache_key]
     exact = _exact_state(env)
 
     def body(carry, xs):
         state, params, act_key = carry
-        t, idx = xs
+        t = xs
         if exact:  # the C MuJoCo state bits; float64 qpos/qvel are read from them on the host
             before = {"_state_rows": state.physics.rows}
         else:
             qpos, qvel = env.qpos_qvel(state)
             before = {"infos/qpos": qpos, "infos/qvel": qvel}
-        if per_env:
-            p = jax.tree.map(lambda x: x[idx], params)
-            mu, log_std = jax.vmap(spec.actor_apply)(p, state.obs)
-        else:
-            mu, log_std = spec.actor_apply(jax.tree.map(lambda x: x[0], params), state.obs)
+        mu, log_std = spec.actor_apply(params, state.obs)
         key = jax.random.fold_in(act_key, t)
         action, log_prob = tanh_gaussian_sample(key, mu, jnp.exp(log_std))
         new_state, tr = env.step(state, action)
@@ -85,9 +78,9 @@ def _chunk_fn(env, spec, num_envs: int, chunk: int, per_env: bool) -> Callable:
         }
         return (new_state, params, act_key), rows
 
-    def run(state, params, act_key, t0, idx):
+    def run(state, params, act_key, t0):
         ts = t0 + jnp.arange(chunk, dtype=jnp.int32)
-        (state, _, _), rows = jax.lax.scan(body, (state, params, act_key), (ts, idx))
+        (state, _, _), rows = jax.lax.scan(body, (state, params, act_key), ts)
         return state, rows
 
     fn = jax.jit(run)
@@ -106,7 +99,6 @@ def rollout(
     env,
     spec,
     params,
-    boundaries: np.ndarray | None,
     size: int,
     num_envs: int,
     key: jax.Array,
@@ -114,22 +106,18 @@ def rollout(
     progress: bool,
     desc: str,
 ) -> tuple[dict[str, np.ndarray], dict[str, float]]:
-    """Collect `size` rows (D4RL raw layout, env-major, cut) with params [K, ...].
-
-    boundaries: None (K = 1) or replay_boundaries(...) over the flat stream.
-    """
+    """Collect `size` rows (D4RL raw layout, env-major, cut) of the policy `params`: E = num_envs
+    streams of T = ceil(size / E) steps, each stored contiguously; a stream's last row is a
+    time-out unless it terminates (the stream is cut there)."""
     e = num_envs
     t_len = math.ceil(size / e)
     chunk = int(chunk_steps or DEFAULT_CHUNK)
     n_chunks = math.ceil(t_len / chunk)
     chunk = math.ceil(t_len / n_chunks)  # balanced: fewer than n_chunks wasted steps per env
-    per_env = boundaries is not None and len(boundaries) > 2
-    fn = _chunk_fn(env, spec, e, chunk, per_env)
+    fn = _chunk_fn(env, spec, e, chunk)
     reset_key, act_key = jax.random.split(key)
     state = _reset_fn(env, e)(reset_key)
     params = jax.tree.map(jnp.asarray, params)
-    if boundaries is None:
-        params = jax.tree.map(lambda x: x[None], params)
 
     o, a, nq, nv = env.obs_dim, env.action_dim, env.nq, env.nv
     layout = {
@@ -144,14 +132,6 @@ def rollout(
         "infos/qvel": ((nv,), np.float64),
     }
     buf = {k: np.empty((e, t_len) + shape, dt) for k, (shape, dt) in layout.items()}
-    stream_start = (np.arange(e, dtype=np.int64) * t_len)[None, :]
-
-    def snapshot_index(t0: int) -> np.ndarray:
-        if not per_env:
-            return np.zeros((chunk, e), np.int32)
-        g = stream_start + np.arange(t0, t0 + chunk, dtype=np.int64)[:, None]
-        k = np.searchsorted(boundaries, g, side="right") - 1
-        return np.clip(k, 0, len(boundaries) - 2).astype(np.int32)
 
     timing = {"first_chunk_s": 0.0, "first_chunk_rows": 0}
     t_start = time.perf_counter()
@@ -175,7 +155,7 @@ def rollout(
         pending = None
         for c in range(n_chunks):
             t0 = c * chunk
-            state, rows = fn(state, params, act_key, jnp.int32(t0), jnp.asarray(snapshot_index(t0)))
+            state, rows = fn(state, params, act_key, jnp.int32(t0))
             if pending is not None:
                 store(*pending)
             pending = (t0, rows)
@@ -196,10 +176,6 @@ def rollout(
     ends = np.unique(ends[ends >= 0])  # last row of every (cut) stream
     timeouts[ends] |= ~terminals[ends]
     flat["timeouts"] = timeouts
-    if per_env:
-        g = np.arange(size, dtype=np.int64)
-        snapshot = np.searchsorted(boundaries, g, side="right") - 1
-        flat["infos/policy_index"] = snapshot.astype(np.int32)
     return flat, timing
 
 
