@@ -84,8 +84,7 @@ def read_evaluations(folder: Path) -> list[dict]:
     if tidy.exists():
         with tidy.open(newline="") as f:
             rows = [r for r in csv.DictReader(f) if r.get("stage", "finetune") == "finetune" and r.get("return")]
-        at = "eval_env_steps" if rows and "eval_env_steps" in rows[0] else "env_steps"
-        evals = [(r["beta"], r["seed"], r[at], r["return"]) for r in rows]
+        evals = [(r["beta"], r["seed"], r.get("eval_env_steps") or r["env_steps"], r["return"]) for r in rows]
     else:
         stage = folder / "finetune" / "stage.json"
         runs = json.loads(stage.read_text()).get("runs", []) if stage.exists() else []

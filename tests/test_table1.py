@@ -3,6 +3,7 @@ against numpy, the aggregate against a direct IQM, Figure 2's 12 panels, and wha
 
 import csv
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -166,3 +167,11 @@ def test_runs_only_what_is_unfinished(results, monkeypatch):
                             "--finetune.seeds", "3", "--finetune.betas", "0.1", "0.01", "0.001", "0.0",
                             "--out", str(root / "walker2d-medium" / "paper"), "--no-progress"]
     assert calls[1][calls[1].index("--out") + 1] == str(root / "hopper-medium")
+
+
+def test_reads_the_pipelines_own_metrics_csv_as_its_jsonl(results, tmp_path):
+    tracking = pytest.importorskip("upq_jax.tracking")
+    shutil.copytree(results["root"] / "hopper-medium-replay", tmp_path / "f")
+    jsonl = table1.read_evaluations(tmp_path / "f")
+    tracking.write_tidy(tmp_path / "f")
+    assert (tmp_path / "f" / "metrics.csv").exists() and table1.read_evaluations(tmp_path / "f") == jsonl
