@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Literal
 
 from upq_jax.envs.core import DEFAULT_BACKEND
+from upq_jax.networks import Precision
 
 Backend = Literal["mjx", "mujoco"]
 Sampling = Literal["balanced", "uniform", "symmetric"]
@@ -96,6 +97,9 @@ class PretrainConfig:
     """actor (and temperature) learning rate"""
     critic_lr: float = 3e-4
     """critic learning rate"""
+    precision: Precision = "default"
+    """matmul precision of the networks: default (JAX's: TF32 on GPUs), float32, or bfloat16
+    (bfloat16 products, float32 accumulation, parameters and optimiser states)"""
     eval_every: int = 50
     """evaluate the agents after every k epochs and the last"""
     eval_episodes: int = 10
@@ -149,12 +153,18 @@ class FinetuneConfig:
     """target networks' soft-update rate"""
     init_alpha: float = 1.0
     """initial SAC temperature"""
+    precision: Precision = "default"
+    """matmul precision of the networks: default (JAX's: TF32 on GPUs), float32, or bfloat16
+    (bfloat16 products, float32 accumulation, parameters and optimiser states)"""
     online_capacity: int | None = None
     """online ring size (default: every online step of the run)"""
     eval_every: int = 1
     """evaluate after every k epochs and the last (played during the next epoch's collection)"""
-    eval_episodes: int = 10
-    """episodes per evaluation (deterministic ensemble policy)"""
+    eval_episodes: int = 5
+    """episodes per evaluation after each epoch (deterministic ensemble policy; Off2OnRL's 5000
+    evaluation steps a epoch are about 5 episodes)"""
+    final_eval_episodes: int = 10
+    """episodes of the final policy's evaluation"""
     eval_on: Literal["auto", "collect", "train", "host"] = "auto"
     """where evaluations run: "collect" plays them in the collection scan on the training
     device; "train" in the training scan, one env step per update (the mujoco backend's physics
@@ -179,7 +189,7 @@ def preset(name: str) -> tuple[DataConfig, PretrainConfig, FinetuneConfig]:
         pre = dataclasses.replace(pre, epochs=20, steps_per_epoch=500, hidden=(128, 128), bc_steps=2_000,
                                   eval_every=10, ckpt_every=10, eval_episodes=5)
         fine = dataclasses.replace(fine, epochs=10, env_steps_per_epoch=500, updates_per_epoch=500,
-                                   first_epoch_multiplier=1, eval_episodes=5, ckpt_every=5)
+                                   first_epoch_multiplier=1, eval_episodes=5, final_eval_episodes=5, ckpt_every=5)
     elif name == "test":
         data.size = 4_000
         pre = dataclasses.replace(pre, n_agents=2, epochs=2, steps_per_epoch=20, batch_size=32,
@@ -187,7 +197,7 @@ def preset(name: str) -> tuple[DataConfig, PretrainConfig, FinetuneConfig]:
                                   eval_episodes=2, ckpt_every=1)
         fine = dataclasses.replace(fine, betas=(0.01, 0.0), epochs=2, env_steps_per_epoch=50,
                                    updates_per_epoch=20, first_epoch_multiplier=2, batch_size=32,
-                                   density_batch_size=32, eval_episodes=2, ckpt_every=1)
+                                   density_batch_size=32, eval_episodes=2, final_eval_episodes=2, ckpt_every=1)
     return data, pre, fine
 
 
@@ -196,6 +206,7 @@ _POSITIVE = ">= 1"
 _RULES = {
     **{f: (lambda v: v >= 1, _POSITIVE) for f in (
         "n_agents", "epochs", "steps_per_epoch", "batch_size", "num_random", "eval_every", "eval_episodes",
+        "final_eval_episodes",
         "ckpt_every", "seeds", "env_steps_per_epoch", "updates_per_epoch", "first_epoch_multiplier",
         "density_batch_size")},
     "size": (lambda v: v is None or v >= 1, ">= 1 (or unset for D4RL's size)"),

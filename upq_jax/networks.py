@@ -2,12 +2,18 @@
 
 Parameters of an ensemble are these modules' parameters stacked on a leading member axis
 (see `upq_jax.agents.ensemble.init_members` / `apply_members`).
+
+Matmul precision (`Precision`): "default" is JAX's (TF32 on NVIDIA GPUs since Ampere, float32 on
+a CPU); "float32" asks for full float32 products; "bfloat16" multiplies bfloat16-rounded inputs
+and weights with float32 accumulation and a float32 result. Parameters, activations between
+layers, losses and optimiser states stay float32 in every mode.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from typing import Literal
 
 import flax.linen as nn
 import jax
@@ -15,6 +21,28 @@ import jax.numpy as jnp
 
 LOG_STD_MIN = -20.0
 LOG_STD_MAX = 2.0
+
+Precision = Literal["default", "float32", "bfloat16"]
+PRECISIONS = ("default", "float32", "bfloat16")
+
+
+def dot_general_for(precision: Precision):
+    """The `jax.lax.dot_general` of a matmul precision (see the module docstring)."""
+    if precision not in PRECISIONS:
+        raise ValueError(f"unknown matmul precision {precision!r}; valid: {', '.join(PRECISIONS)}")
+    if precision == "bfloat16":
+        def bf16(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
+            return jax.lax.dot_general(lhs.astype(jnp.bfloat16), rhs.astype(jnp.bfloat16), dimension_numbers,
+                                       preferred_element_type=jnp.float32)
+
+        return bf16
+    if precision == "float32":
+        def f32(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
+            return jax.lax.dot_general(lhs, rhs, dimension_numbers, precision=jax.lax.Precision.HIGHEST,
+                                       preferred_element_type=preferred_element_type)
+
+        return f32
+    return jax.lax.dot_general
 
 # PyTorch's (and rlkit's fan-in) default: U(-1/sqrt(fan_in), 1/sqrt(fan_in)).
 _hidden_init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
@@ -41,13 +69,15 @@ class BiasInMatmulDense(nn.Module):
 
     features: int
     kernel_init: nn.initializers.Initializer = _hidden_init
+    dot_general: object = jax.lax.dot_general
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         kernel = self.param("kernel", self.kernel_init, (x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
         ones = jnp.ones(x.shape[:-1] + (1,), x.dtype)
-        return jnp.concatenate([x, ones], axis=-1) @ jnp.concatenate([kernel, bias[None]], axis=0)
+        lhs, rhs = jnp.concatenate([x, ones], axis=-1), jnp.concatenate([kernel, bias[None]], axis=0)
+        return self.dot_general(lhs, rhs, (((lhs.ndim - 1,), (0,)), ((), ())))
 
 
 class MLP(nn.Module):
@@ -60,14 +90,17 @@ class MLP(nn.Module):
     out_dim: int
     out_init_scale: float = 3e-3
     bias_in_matmul: bool = False
+    precision: Precision = "default"
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
+        dot = dot_general_for(self.precision)
         for i, width in enumerate(self.hidden):
             dense = BiasInMatmulDense if (i == 0 and self.bias_in_matmul) else nn.Dense
-            x = nn.relu(dense(width, kernel_init=_hidden_init, name=f"Dense_{i}")(x))
+            x = nn.relu(dense(width, kernel_init=_hidden_init, name=f"Dense_{i}", dot_general=dot)(x))
         init = _uniform(self.out_init_scale)
-        return nn.Dense(self.out_dim, kernel_init=init, bias_init=init, name=f"Dense_{len(self.hidden)}")(x)
+        return nn.Dense(self.out_dim, kernel_init=init, bias_init=init, name=f"Dense_{len(self.hidden)}",
+                        dot_general=dot)(x)
 
 
 class Actor(nn.Module):
@@ -78,10 +111,11 @@ class Actor(nn.Module):
 
     action_dim: int
     hidden: Sequence[int] = (256, 256)
+    precision: Precision = "default"
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        out = MLP(self.hidden, 2 * self.action_dim)(obs)
+        out = MLP(self.hidden, 2 * self.action_dim, precision=self.precision)(obs)
         mu, log_std = jnp.split(out, 2, axis=-1)
         return mu, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
@@ -100,6 +134,7 @@ class TwinCritic(nn.Module):
 
     hidden: Sequence[int] = (256, 256)
     copy_input: bool = False
+    precision: Precision = "default"
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
@@ -110,7 +145,7 @@ class TwinCritic(nn.Module):
             in_axes=0 if self.copy_input else None,
             out_axes=0,
             axis_size=2,
-        )(self.hidden, 1, bias_in_matmul=self.copy_input)
+        )(self.hidden, 1, bias_in_matmul=self.copy_input, precision=self.precision)
         x = jnp.concatenate([obs, action], axis=-1)
         return heads(jnp.broadcast_to(x, (2,) + x.shape) if self.copy_input else x)[..., 0]
 
@@ -138,22 +173,26 @@ def validate_dims(owner: str, obs_dim: int, action_dim: int, hidden) -> tuple[in
 
 @dataclasses.dataclass(frozen=True)
 class AgentSpec:
-    """Static description of one actor-critic agent (hashable; safe as a static jit argument)."""
+    """Static description of one actor-critic agent (hashable; safe as a static jit argument).
+    `precision` is the matmul precision of its networks (module docstring); the parameters are
+    the same in every precision."""
 
     obs_dim: int
     action_dim: int
     hidden: tuple[int, ...] = (256, 256)
+    precision: Precision = "default"
 
     def __post_init__(self):
         object.__setattr__(self, "hidden", validate_dims("AgentSpec", self.obs_dim, self.action_dim, self.hidden))
+        dot_general_for(self.precision)  # validates the name
 
     @property
     def actor(self) -> Actor:
-        return Actor(self.action_dim, self.hidden)
+        return Actor(self.action_dim, self.hidden, self.precision)
 
     @property
     def critic(self) -> TwinCritic:
-        return TwinCritic(self.hidden)
+        return TwinCritic(self.hidden, precision=self.precision)
 
     def init_actor(self, key: jax.Array):
         return self.actor.init(key, jnp.zeros((1, self.obs_dim)))["params"]
@@ -168,4 +207,4 @@ class AgentSpec:
 
     def critic_apply(self, params, obs: jax.Array, action: jax.Array, copy_input: bool = False) -> jax.Array:
         """q [2, ...]; `copy_input` pays off for many rows (see `TwinCritic`)."""
-        return TwinCritic(self.hidden, copy_input).apply({"params": params}, obs, action)
+        return TwinCritic(self.hidden, copy_input, self.precision).apply({"params": params}, obs, action)
