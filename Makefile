@@ -38,7 +38,8 @@ test-all: $(STAMP)
 run: $(STAMP)
 	$(BIN)/python -m upq_jax run --task $(TASK) --preset $(PRESET) $(ARGS)
 
-# Table 1 and Figure 2 (experiments/table1.py): runs what is missing, then tabulates
+# Table 1, Figure 2 and the aggregate (experiments/table1.py): runs what is missing, then tabulates;
+# ARGS=--collect-only rebuilds them from existing results alone
 table1: $(STAMP)
 	$(BIN)/python experiments/table1.py $(ARGS)
 
