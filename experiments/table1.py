@@ -46,12 +46,10 @@ from __future__ import annotations
 
 import argparse
 import csv
-import importlib.util
 import io
 import json
 import subprocess
 import sys
-import types
 import warnings
 from pathlib import Path
 
@@ -159,20 +157,11 @@ def collect(results: Path, preset: str) -> tuple[list[dict], dict, dict]:
 
 
 def _rliable():
-    """rliable's (library, metrics). rliable uses only arch.bootstrap; where arch's package
-    __init__ fails to import (arch 7.2 under pandas 3: TypeError from pandas' deprecate_kwarg),
-    arch is loaded as a bare package and only arch.bootstrap is imported."""
+    """rliable's (library, metrics), with a one-line hint where the stats extra is missing."""
     try:
         from rliable import library, metrics
     except ImportError as e:
         raise ImportError(f'{e} (install the stats extra: pip install -e ".[stats]")') from None
-    except TypeError:
-        for name in [n for n in sys.modules if n == "arch" or n.startswith(("arch.", "rliable"))]:
-            del sys.modules[name]
-        arch = types.ModuleType("arch")
-        arch.__path__ = list(importlib.util.find_spec("arch").submodule_search_locations)
-        sys.modules["arch"] = arch
-        from rliable import library, metrics
     return library, metrics
 
 
