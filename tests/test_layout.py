@@ -24,7 +24,7 @@ FLOORS = [  # (module prefix, floor); the longest matching prefix wins
     ("upq_jax.agents.ensemble", 3), ("upq_jax.agents.checks", 3), ("upq_jax.replay", 3),
     ("upq_jax.agents", 4),
     ("upq_jax.training", 5),
-    ("upq_jax.pipeline", 6), ("upq_jax.bench", 6), ("upq_jax.logging", 6), ("upq_jax.cli", 6),
+    ("upq_jax.pipeline", 6), ("upq_jax.bench", 6), ("upq_jax.logging", 6), ("upq_jax.tracking", 6), ("upq_jax.cli", 6),
     ("upq_jax.config", 6), ("upq_jax.__main__", 6), ("upq_jax", 6),
 ]
 

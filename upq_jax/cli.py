@@ -1,13 +1,15 @@
 """`python -m upq_jax <command>`: data, pretrain, finetune, run, bench, tasks.
 
 Every user error (unknown task or preset, a bad dataset file, an unwritable folder, a missing
-GPU, a diverged run) ends with one line on stderr and exit status 2.
+GPU, a diverged run) ends with one line on stderr and exit status 2, before anything is written
+where it can be found first; ``--debug`` (or ``UPQ_JAX_DEBUG=1``) re-raises it with its traceback.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import sys
 from pathlib import Path
 from typing import Literal
@@ -15,6 +17,7 @@ from typing import Literal
 import tyro
 
 from upq_jax import config as C
+from upq_jax.version import __version__
 
 COMMANDS = {
     "tasks": "list the tasks, environments and where datasets are looked for",
@@ -40,7 +43,13 @@ class RunArgs:
     """redo stages whose config changed (deletes their old results)"""
     device: Literal["auto", "cpu", "gpu"] = "auto"
     """require a device kind; 'gpu' fails clearly when JAX sees none"""
-    no_progress: bool = False
+    progress: bool = True
+    """progress bars with an ETA per stage (--no-progress: log lines only)"""
+    debug: bool = False
+    """re-raise an error with its traceback instead of the one-line message (also UPQ_JAX_DEBUG=1)"""
+    log: tyro.conf.UseAppendAction[tuple[C.LogKind, ...]] = ("csv",)
+    """per-epoch metrics of every run besides metrics.jsonl: csv (metrics.csv; on unless none), tensorboard, wandb"""
+    wandb: C.WandbConfig = dataclasses.field(default_factory=C.WandbConfig)
     ensemble: Path | None = None
     """(finetune) start from this pretrained ensemble instead of pretraining: a file, or a task
     name with a shipped ensemble (`python -m upq_jax tasks` lists them)"""
@@ -82,14 +91,54 @@ def _pipeline(cmd: str, argv: list[str]) -> int:
         raise ValueError(f"task {args.task!r} names an environment but no dataset; e.g. {env}-medium-replay")
     task = f"{env}-{kind}"
     _check_device(args.device)
+    if cmd == "pretrain" and args.ensemble is not None:
+        raise ValueError("--ensemble applies to finetune and run (they start from it instead of pretraining); "
+                         "pretrain always trains its own ensemble")
     st = P.Stages(task, args.preset, args.data, args.pretrain, args.finetune,
-                  args.out or P.default_out(task, args.preset), args.force, not args.no_progress)
+                  args.out or P.default_out(task, args.preset), args.force, args.progress, args.log, args.wandb)
     upto = {"pretrain": "pretrain", "finetune": "finetune", "run": "report"}[cmd]
     from upq_jax.pipeline.ensembles import resolve_ensemble
 
     ensemble = resolve_ensemble(args.ensemble) if args.ensemble is not None else None
+    if ensemble is None:
+        P.check_data(st)  # a missing dataset fails before the timing below
+        notice = cpu_notice(st)
+        if notice is not None:
+            print(notice)
     P.run_all(st, upto=upto, ensemble=ensemble)
     return 0
+
+
+CPU_NOTICE_UPDATES = 1_000_000
+"""pretraining of at least this many agent-updates on a machine without GPU gets the time notice"""
+
+
+def cpu_notice(st, steps: int = 10) -> str | None:
+    """On a machine whose JAX sees no GPU, a pretraining of `CPU_NOTICE_UPDATES` or more
+    agent-updates (the paper preset: 4 x 1M) not yet done in the results folder: one line saying
+    how long it will take here, from a timing of `steps` CQL updates of its agents, and how to
+    run the quick preset instead. None otherwise."""
+    import jax
+
+    cfg = st.pretrain
+    total = cfg.epochs * cfg.steps_per_epoch
+    if jax.default_backend() == "gpu" or cfg.n_agents * total < CPU_NOTICE_UPDATES or (
+            st.out / "pretrain" / "done.json").exists():
+        return None
+    from upq_jax.bench.training import bench_pretrain
+    from upq_jax.envs import parse_task
+
+    (rec,) = bench_pretrain(n_agents=(cfg.n_agents,), steps=steps, batch=cfg.batch_size, hidden=cfg.hidden,
+                            env_name=parse_task(st.task)[0], size=10_000, repeats=1)
+    per_update = rec["seconds_per_epoch"] / steps
+    hours = per_update * total / 3600
+    took = f"{hours / 24:.1f} days" if hours >= 48 else f"{hours:.1f} hours"
+    fine = st.finetune
+    return (f"[{st.preset}] no GPU: on this machine ({jax.devices()[0].device_kind}, {os.cpu_count()} cores) "
+            f"pretraining {cfg.n_agents} CQL agents x {total:,} updates takes about {took} "
+            f"({per_update:.3f} s per update of the {cfg.n_agents} agents, timed now), and fine-tuning "
+            f"{len(fine.betas) * fine.seeds} runs x {fine.epochs * fine.updates_per_epoch:,} updates comes on top; "
+            "`make run PRESET=quick` (--preset quick) finishes in minutes, NOT comparable to the paper")
 
 
 @dataclasses.dataclass
@@ -102,8 +151,12 @@ class DataArgs:
     """all 12 paper tasks (and the expert datasets they need)"""
     size: int | None = None
     """transitions per generated dataset (default: D4RL's sizes)"""
+    source: C.DataSource = "auto"
+    """auto: D4RL folder, then Minari, then generated; d4rl / minari: that one or fail; generated: generated only"""
     backend: C.Backend = C.DEFAULT_BACKEND
+    """environment backend for generation"""
     seed: int = 0
+    """seed of a generated dataset's rollouts"""
     json_out: Path | None = None
     """also write the statistics as JSON here"""
 
@@ -118,8 +171,9 @@ def _data(argv: list[str]) -> int:
         raise ValueError("name at least one task (e.g. `data hopper-medium`) or pass --all")
     rows = []
     for task in tasks:
-        st = P.Stages(task, "data", C.DataConfig(size=args.size, backend=args.backend, seed=args.seed),
-                      C.PretrainConfig(), C.FinetuneConfig(), Path("."), progress=True)
+        st = P.Stages(task, "data", C.DataConfig(size=args.size, source=args.source, backend=args.backend,
+                                                  seed=args.seed), C.PretrainConfig(), C.FinetuneConfig(), Path("."))
+        P.check_data(st)
         _, info = P.resolve(st)
         rows.append(dataclasses.asdict(info))
     print(P.format_datasets(rows))
@@ -135,7 +189,9 @@ class BenchArgs:
     """Run benchmarks and write their JSON records."""
 
     what: tyro.conf.Positional[Literal["update", "env", "pretrain", "finetune", "data", "all"]] = "all"
+    """which benchmark"""
     out: Path = Path("bench.json")
+    """where the JSON records go"""
     small: bool | None = None
     """small sizes (figures then say so); default: small without a GPU, full sizes with one"""
 
@@ -171,17 +227,28 @@ def _tasks(argv: list[str]) -> int:
 
 
 def _usage() -> str:
-    lines = ["usage: python -m upq_jax <command> [options]   (<command> --help for its options)", ""]
+    lines = ["usage: python -m upq_jax [--version] [--debug] <command> [options]   (<command> --help for its options)",
+             ""]
     lines += [f"  {name:9s} {text}" for name, text in COMMANDS.items()]
+    lines += ["", "  --debug (or UPQ_JAX_DEBUG=1) re-raises errors with their traceback instead of one line"]
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    debug = os.environ.get("UPQ_JAX_DEBUG", "") not in ("", "0")
+    while argv and argv[0] in ("--debug", "--version"):
+        if argv.pop(0) == "--version":
+            print(f"upq_jax {__version__}")
+            return 0
+        debug = True
     if not argv or argv[0] in ("-h", "--help", "help"):
         print(_usage())
         return 0
     cmd, rest = argv[0], argv[1:]
+    debug = debug or "--debug" in rest
+    if cmd not in ("pretrain", "finetune", "run"):  # only the pipeline's commands take it as an option
+        rest = [a for a in rest if a != "--debug"]
     if cmd not in COMMANDS:
         print(f"error: unknown command {cmd!r}; valid commands: {', '.join(COMMANDS)}", file=sys.stderr)
         return 2
@@ -199,6 +266,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"stopped: {e}", file=sys.stderr)
         return 130
     except (ValueError, FileNotFoundError, ImportError, TrainingDiverged) as e:
+        if debug:
+            raise
         print(f"error: {str(e).splitlines()[0] if str(e) else type(e).__name__}", file=sys.stderr)
         return 2
 

@@ -4,7 +4,7 @@
 pretraining and fine-tuning stages, `placement` decides where evaluations run, `report` writes
 the table and curves (`plots`)."""
 
-from upq_jax.pipeline.datasets import format_datasets, resolve, stage_data
+from upq_jax.pipeline.datasets import check_data, format_datasets, resolve, stage_data
 from upq_jax.pipeline.folder import ResultsFolderError, default_out, format_devices, prepare_out, record_config
 from upq_jax.pipeline.placement import TRAIN_EVAL_MIN_RUNS, eval_site
 from upq_jax.pipeline.report import format_table, overrides, preset_label, report, summarize
@@ -15,6 +15,7 @@ __all__ = [
     "TRAIN_EVAL_MIN_RUNS",
     "ResultsFolderError",
     "Stages",
+    "check_data",
     "default_out",
     "eval_site",
     "format_datasets",

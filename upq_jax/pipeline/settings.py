@@ -21,7 +21,11 @@ class Stages:
     out: Path
     force: bool = False
     progress: bool = True
+    log: tuple[str, ...] = ("csv",)
+    """where each stage's per-epoch metrics go besides metrics.jsonl (`config.log_kinds`)"""
+    wandb: C.WandbConfig = dataclasses.field(default_factory=C.WandbConfig)
 
     def __post_init__(self):
         for section in ("data", "pretrain", "finetune"):
             C.validate(section, getattr(self, section))
+        C.log_kinds(self.log)

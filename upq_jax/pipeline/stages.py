@@ -21,7 +21,7 @@ import jax
 import numpy as np
 
 from upq_jax import config as C
-from upq_jax import pytree
+from upq_jax import pytree, tracking
 from upq_jax.agents import cql, upq
 from upq_jax.checkpoint import Checkpointer, write_json
 from upq_jax.data import Dataset, DatasetInfo
@@ -92,13 +92,15 @@ def stage_pretrain(st: Stages, dataset: Dataset, info: DatasetInfo, log: Log = p
 
     ckpt = Checkpointer(d / "ckpt")
     record_device(d, ckpt)
+    tracker = tracking.open_tracker(st.log, st.out, "pretrain", st.task, st.preset, tracking.agent_runs(cfg.n_agents),
+                                    C.to_dict(cfg), st.wandb)
     loop = runner.EpochLoop(
         name="pretrain", n_epochs=cfg.epochs, steps_per_epoch=cfg.steps_per_epoch, epoch_fn=epoch,
         eval_fn=evaluate, eval_every=cfg.eval_every, deferred_eval=True, checkpointer=ckpt,
         ckpt_every=cfg.ckpt_every, metrics_path=d / "metrics.jsonl", progress=st.progress,
-        postfix=lambda rows: _latest(rows, ("critic_loss", "return_ensemble"), "{:.1f}"),
+        postfix=lambda rows: _latest(rows, ("critic_loss", "return_ensemble"), "{:.1f}"), on_row=tracker.on_row,
     )
-    with host_worker(site) as worker:
+    with host_worker(site) as worker, tracker:
         states, rows = runner.run(loop, states, resume=True)
     pretrain.save_ensemble(ens_path, states, {"task": st.task, "dataset": data_fingerprint(info)})
     last = next((r for r in reversed(rows) if "return_ensemble" in r), {})
@@ -201,14 +203,16 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
 
     ckpt = Checkpointer(d / "ckpt")
     record_device(d, ckpt)
+    tracker = tracking.open_tracker(st.log, st.out, "finetune", st.task, st.preset, tracking.sweep_runs(runs),
+                                    {**C.to_dict(cfg), "ensemble": str(ensemble_path)}, st.wandb)
     loop = runner.EpochLoop(
         name="finetune", n_epochs=cfg.epochs, steps_per_epoch=cfg.updates_per_epoch, epoch_fn=epoch,
         eval_fn=evaluate, eval_every=cfg.eval_every, eval_initial=True, deferred_eval=True,
         checkpointer=ckpt, ckpt_every=cfg.ckpt_every,
         metrics_path=d / "metrics.jsonl", progress=st.progress,
-        postfix=lambda rows: _latest(rows, ("return",), "{:.0f}"),
+        postfix=lambda rows: _latest(rows, ("return",), "{:.0f}"), on_row=tracker.on_row,
     )
-    with host_worker(eval_on) as worker:
+    with host_worker(eval_on) as worker, tracker:
         states, rows = runner.run(loop, states, resume=True)
     write_json(d / "done.json", {"fingerprint": fp, "runs": runs, "wall_s": rows[-1]["wall_s"] if rows else 0.0})
     return d
@@ -231,6 +235,7 @@ def stage_report(st: Stages, log: Log = print) -> dict:
 def run_all(st: Stages, upto: str = "report", ensemble: Path | None = None, log: Log = print) -> dict | None:
     """Run the stages in order up to `upto` ("data", "pretrain", "finetune" or "report")."""
     check_data(st)
+    tracking.check_loggers(st.log)
     prepare_out(st)
     dataset, info = stage_data(st, log)
     if upto == "data":

@@ -53,6 +53,10 @@ class EpochLoop:
     postfix: Callable[[list[dict[str, Any]]], dict[str, Any]] | None = None
     """rows so far -> progress-bar fields"""
     progress: bool = True
+    on_row: Callable[[dict[str, Any]], None] | None = None
+    """called once with each row when it is complete and written: at once, or with deferred
+    evaluations once the next epoch has merged its evaluation into it (the last row at the end);
+    a resumed run passes the rows from its checkpoint on"""
 
 
 def _first_nonfinite(metrics: dict[str, Any]) -> str | None:
@@ -61,6 +65,11 @@ def _first_nonfinite(metrics: dict[str, Any]) -> str | None:
         if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
             return k
     return None
+
+
+def _plain(values: dict[str, Any]) -> dict[str, Any]:
+    """Metrics as they are written: numbers and (nested) lists."""
+    return {k: np.asarray(v).tolist() for k, v in values.items()}
 
 
 def run(loop: EpochLoop, state, resume: bool = False):
@@ -79,8 +88,13 @@ def run(loop: EpochLoop, state, resume: bool = False):
         if metrics_file is not None:
             metrics_file.write(rows)
 
+    def complete(row):
+        if loop.on_row is not None:
+            loop.on_row(dict(row))
+
     if loop.eval_initial and start == 0 and loop.eval_fn is not None and not loop.deferred_eval:
-        record({"epoch": 0, **loop.eval_fn(state, 0), "wall_s": 0.0})
+        record({"epoch": 0, **_plain(loop.eval_fn(state, 0)), "wall_s": 0.0})
+        complete(rows[-1])
 
     t0 = time.perf_counter() - (rows[-1].get("wall_s", 0.0) if rows else 0.0)  # wall time continues on resume
     bar = tqdm(total=loop.n_epochs, initial=start, desc=loop.name, unit="epoch",
@@ -98,18 +112,23 @@ def run(loop: EpochLoop, state, resume: bool = False):
                     f"{first}-{last}); last checkpoint: {last_ckpt}"
                 )
             if prior is not None:
-                prior = {k: np.asarray(v).tolist() for k, v in prior.items()}
+                prior = _plain(prior)
                 if rows and rows[-1]["epoch"] == epoch:
                     rows[-1].update(prior)
                 else:
                     rows.append({"epoch": epoch, **prior, "wall_s": 0.0})
+            before = rows[-1] if loop.deferred_eval and rows and rows[-1]["epoch"] == epoch else None
             done = epoch + 1
-            row = {"epoch": done, **{k: np.asarray(v).tolist() for k, v in metrics.items()}}
+            row = {"epoch": done, **_plain(metrics)}
             due = done == loop.n_epochs or (done % loop.eval_every == 0 and not loop.deferred_eval)
             if loop.eval_fn is not None and due:
-                row.update(loop.eval_fn(state, done))
+                row.update(_plain(loop.eval_fn(state, done)))
             row["wall_s"] = time.perf_counter() - t0
             record(row)
+            if before is not None:  # its deferred evaluation is in now
+                complete(before)
+            if not loop.deferred_eval or done == loop.n_epochs:
+                complete(row)
             finished = (done, state)
             if ckpt is not None and (done % loop.ckpt_every == 0 or done == loop.n_epochs):
                 last_ckpt = str(ckpt.save(done, state, {"epoch": done}))
