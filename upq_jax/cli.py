@@ -51,8 +51,7 @@ class RunArgs:
     """per-epoch metrics of every run besides metrics.jsonl: csv (metrics.csv; on unless none), tensorboard, wandb"""
     wandb: C.WandbConfig = dataclasses.field(default_factory=C.WandbConfig)
     ensemble: Path | None = None
-    """(finetune) start from this pretrained ensemble instead of pretraining: a file, or a task
-    name with a shipped ensemble (`python -m upq_jax tasks` lists them)"""
+    """(finetune, run) start from this ensemble, not pretraining: a file, or a task with a shipped one (see `tasks`)"""
     data: C.DataConfig = dataclasses.field(default_factory=C.DataConfig)
     pretrain: C.PretrainConfig = dataclasses.field(default_factory=C.PretrainConfig)
     finetune: C.FinetuneConfig = dataclasses.field(default_factory=C.FinetuneConfig)
@@ -122,7 +121,7 @@ def cpu_notice(st, steps: int = 10) -> str | None:
 
     cfg = st.pretrain
     total = cfg.epochs * cfg.steps_per_epoch
-    if jax.default_backend() == "gpu" or cfg.n_agents * total < CPU_NOTICE_UPDATES or (
+    if jax.default_backend() != "cpu" or cfg.n_agents * total < CPU_NOTICE_UPDATES or (
             st.out / "pretrain" / "done.json").exists():
         return None
     from upq_jax.bench.training import bench_pretrain

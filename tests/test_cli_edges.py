@@ -1,0 +1,121 @@
+"""The CLI's edges: errors that must come before anything is written (one line, exit status 2),
+--version, --debug, every option described, and the notice of a long run on a machine without GPU."""
+
+import dataclasses
+import warnings
+from pathlib import Path
+
+import pytest
+import tyro
+
+from upq_jax import cli
+from upq_jax import config as C
+from upq_jax.pipeline import Stages
+from upq_jax.version import __version__
+
+
+def run(args, capsys):
+    rc = cli.main(args)
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err.strip()
+
+
+@pytest.fixture
+def bare(tmp_path, monkeypatch):
+    """No dataset anywhere (a pipeline would generate one into tmp/cache)."""
+    for var, sub in (("UPQ_JAX_DATA_DIR", "cache"), ("D4RL_DATASET_DIR", "d4rl"), ("MINARI_DATASETS_PATH", "minari"),
+                     ("UPQ_JAX_ENSEMBLE_DIR", "ensembles")):
+        monkeypatch.setenv(var, str(tmp_path / sub))
+    monkeypatch.delenv("UPQ_JAX_DEBUG", raising=False)
+    return tmp_path
+
+
+def nothing_written(root: Path):
+    assert not (root / "res").exists() and not (root / "cache").exists()
+
+
+@pytest.mark.parametrize("args, message", [
+    (["finetune", "--ensemble", "MISSING"], "--ensemble MISSING: no such file and no pretrained ensemble"),
+    (["pretrain", "--ensemble", "{file}"], "--ensemble applies to finetune and run"),
+    (["run", "--data.source", "d4rl"], "no D4RL file"),
+    (["run", "--data.source", "minari"], "Minari dataset mujoco/hopper/medium-v0 is not in"),
+    (["run", "--data.source", "minari", "--task", "hopper-random"], "Minari has no random dataset"),
+    (["run", "--data.source", "d4rl", "--data.dataset", "{file}"], "--data.source d4rl applies only without it"),
+    (["run", "--data.dataset", "mujoco/hopper/expert-v0"], "no Minari dataset of that id"),
+    (["run", "--log", "none", "--log", "wandb"], "--log none cannot be combined with wandb"),
+])
+def test_refused_before_anything_is_written(bare, capsys, args, message):
+    file = bare / "some.msgpack"
+    file.write_bytes(b"x")
+    args = [a.replace("{file}", str(file)) for a in args]
+    rc, _, err = run(args + ["--preset", "test", "--out", str(bare / "res"), "--no-progress"]
+                     + ["--task", "hopper-medium"] * ("--task" not in args), capsys)
+    assert rc == 2 and message in err and len(err.splitlines()) == 1 and err.startswith("error: "), err
+    nothing_written(bare)
+
+
+def test_a_missing_logger_package_is_refused_first(bare, capsys, monkeypatch):
+    from upq_jax import tracking
+
+    real = tracking.importlib.util.find_spec
+    monkeypatch.setattr(tracking.importlib.util, "find_spec", lambda n: None if n == "tensorboardX" else real(n))
+    rc, _, err = run(["run", "--task", "hopper-medium", "--preset", "test", "--out", str(bare / "res"),
+                      "--log", "tensorboard"], capsys)
+    assert rc == 2 and err == ('error: --log tensorboard needs tensorboardX: pip install "upq_jax[tensorboard]" '
+                               '(from a checkout: pip install -e ".[tensorboard]")')
+    nothing_written(bare)
+
+
+def test_version(capsys):
+    rc, out, _ = run(["--version"], capsys)
+    assert rc == 0 and out.strip() == f"upq_jax {__version__}"
+
+
+@pytest.mark.parametrize("how", ["option", "first", "env"])
+def test_debug_reraises_with_the_traceback(bare, capsys, monkeypatch, how):
+    args = ["run", "--preset", "huge"]
+    if how == "env":
+        monkeypatch.setenv("UPQ_JAX_DEBUG", "1")
+    else:
+        args = ["--debug", *args] if how == "first" else [*args, "--debug"]
+    with pytest.raises(ValueError, match="unknown preset 'huge'"):
+        cli.main(args)
+    with pytest.raises(ValueError, match="name at least one task"):  # commands without the option take it too
+        cli.main(["data", "--debug"] if how != "env" else ["data"])
+    monkeypatch.delenv("UPQ_JAX_DEBUG", raising=False)
+    assert run(["data"], capsys)[0] == 2  # without it: the one-line error
+
+
+def _actions(cls):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)  # tyro.extras.get_parser
+        parser = tyro.extras.get_parser(cls, default=cli.RunArgs())
+    return [a for a in parser._actions if a.option_strings and a.option_strings[0] != "-h"]
+
+
+def test_every_run_option_has_a_description():
+    actions = _actions(cli.RunArgs)
+    flags = {a.option_strings[0] for a in actions}
+    assert {"--task", "--log", "--debug", "--data.source", "--wandb.project", "--pretrain.n-agents",
+            "--finetune.betas", "--finetune.seed"} <= flags
+    for a in actions:
+        text = (a.help or "").split("(default:")[0].split("(repeatable")[0].strip()
+        assert len(text) >= 8, f"{a.option_strings[0]} has no description: {a.help!r}"
+    for cls in (C.DataConfig, C.PretrainConfig, C.FinetuneConfig, C.WandbConfig):  # so library users see them too
+        for f in dataclasses.fields(cls):
+            assert any(a.option_strings[0].endswith("." + f.name.replace("_", "-")) for a in actions), f.name
+
+
+def test_the_paper_preset_on_a_cpu_says_how_long_it_takes(tmp_path):
+    data, pre, fine = C.preset("paper")
+    tiny = dataclasses.replace(pre, n_agents=2, hidden=(8,), batch_size=8)  # 2 x 1M updates, timed fast
+    st = Stages("hopper-medium", "paper", data, tiny, fine, tmp_path / "res")
+    line = cli.cpu_notice(st, steps=2)
+    assert line is not None and "\n" not in line
+    assert "no GPU" in line and "pretraining 2 CQL agents x 1,000,000 updates takes about" in line
+    assert "fine-tuning 4 runs x 200,000 updates" in line and "--preset quick" in line
+    _, quick_pre, quick_fine = C.preset("quick")
+    assert cli.cpu_notice(Stages("hopper-medium", "quick", data, quick_pre, quick_fine, tmp_path / "q")) is None
+    (tmp_path / "res" / "pretrain").mkdir(parents=True)
+    (tmp_path / "res" / "pretrain" / "done.json").write_text("{}")
+    assert cli.cpu_notice(st) is None  # pretrained already: nothing long left to announce
