@@ -106,6 +106,12 @@ def twin_q_grad(params, obs, act, dq):
     return np.stack(qs), {"VmapMLP_0": _tree_of(names, stacked)}, d_act
 
 
+def density_w(params, obs, action):
+    """Off2OnRL's density-ratio net w(s, a) >= 0 (relu MLP, relu on the output): [B]."""
+    x = np.concatenate([np.asarray(obs, np.float64), np.asarray(action, np.float64)], -1)
+    return np.maximum(mlp(_dense_layers(params), x), 0.0)[..., 0]
+
+
 def member(tree, i):
     return jax.tree.map(lambda x: np.asarray(x)[i], tree)
 

@@ -1,4 +1,5 @@
-"""CQL: the conservative term against numpy; vmapped agents equal single agents; the gap opens."""
+"""CQL: the conservative term against numpy; vmapped agents equal single agents; the gap opens
+(the whole update and the Lagrange multiplier's direction: test_updates_numpy.py)."""
 
 import jax
 import jax.numpy as jnp
@@ -67,13 +68,6 @@ def test_vmapped_agents_equal_single_agents():
         alone = run(pytree.index(states, i), pytree.index(batches, i), step_keys[:, i], False)
         for a, b in zip(jax.tree.leaves(pytree.index(together, i)), jax.tree.leaves(alone), strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
-
-
-def test_lagrange_variant_moves_alpha_prime():
-    cfg = cql.CQLConfig(SPEC, num_random=2, with_lagrange=True)
-    st = cql.init(jax.random.key(0), cfg)
-    st2, m = jax.jit(cql.update)(st, batch_of(jax.random.key(1)), jax.random.key(2), cql.CQLHParams.create(2))
-    assert float(st2.log_alpha_prime) != 0.0 and np.isfinite(float(m["cql_penalty"]))
 
 
 def test_cql_gap_opens_on_good_policy_data():

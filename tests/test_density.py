@@ -1,5 +1,8 @@
+"""The density-ratio net: loss and priorities against numpy, ratios it learns, vmap, checks."""
+
 import jax
 import jax.numpy as jnp
+import npref
 import numpy as np
 import pytest
 
@@ -11,18 +14,6 @@ def batch(obs, action) -> Transition:
     b = obs.shape[0]
     zeros = jnp.zeros((b,))
     return Transition(obs, action, zeros, obs, zeros.astype(bool), zeros.astype(bool))
-
-
-def np_w(params, obs, action):
-    """DensityRatioNet forward pass in float64 numpy."""
-    x = np.concatenate([obs, action], -1).astype(np.float64)
-    names = sorted(params, key=lambda n: int(n.split("_")[-1]))
-    for n in names:
-        x = x @ np.asarray(params[n]["kernel"], np.float64) + np.asarray(
-            params[n]["bias"], np.float64
-        )
-        x = np.maximum(x, 0.0)  # hidden relus and the output relu
-    return x[..., 0]
 
 
 def test_loss_and_priorities_match_numpy():
@@ -40,7 +31,7 @@ def test_loss_and_priorities_match_numpy():
     on_o, on_a = rng.normal(size=(48, 3)) + 1.0, rng.normal(size=(48, 2))
     hp = density.DensityHParams.create(temperature=3.0, eps=1e-10)
 
-    w_off, w_on = np_w(params, off_o, off_a), np_w(params, on_o, on_a)
+    w_off, w_on = npref.density_w(params, off_o, off_a), npref.density_w(params, on_o, on_a)
     assert (w_off == 0).any() and (w_on > 0).sum() > 10  # exercises the relu and the low clip
     eps = 1e-10
     ref_loss = np.mean(-np.log(2 / (w_off + 1) + eps)) - np.mean(
@@ -57,10 +48,13 @@ def test_loss_and_priorities_match_numpy():
         np.asarray(new.params["Dense_0"]["kernel"]), np.asarray(params["Dense_0"]["kernel"])
     )
 
+    # priorities of online rows, some far out (w^(1/T) a thousand times the offline mean): both clips
+    on_o = on_o * np.where(np.arange(48) % 4 == 0, 1e12, 1.0)[:, None]
+    w_on = npref.density_w(params, on_o, on_a)
     p = jax.jit(density.priorities)(state, f32(on_o), f32(on_a), f32(off_o), f32(off_a), hp)
     ref_p = np.clip(w_on ** (1 / 3.0) / (np.mean(w_off ** (1 / 3.0)) + eps), 1e-3, 1e3)
     np.testing.assert_allclose(np.asarray(p), ref_p, rtol=1e-5)
-    assert p.min() >= 1e-3 and p.max() <= 1e3
+    assert (ref_p == 1e-3).any() and (ref_p == 1e3).any() and ((ref_p > 1e-3) & (ref_p < 1e3)).any()
 
 
 def test_checks():
@@ -76,23 +70,36 @@ def test_checks():
         density.DensityConfig(obs_dim=0, action_dim=2)
 
 
-def train(offline_fn, online_fn, steps=400, b=256):
-    """Train a small net on samples drawn by offline_fn / online_fn(key, b) -> (obs, action)."""
-    cfg = density.DensityConfig(obs_dim=1, action_dim=1, hidden=(64, 64))
+CFG = density.DensityConfig(obs_dim=1, action_dim=1, hidden=(64, 64))
+
+
+def far_from_one(key):
+    """A net whose w is far from 1 and varies over the inputs: spread weights, output bias 3."""
+    state = density.init(key, CFG)
+    rng = np.random.default_rng(0)
+    params = jax.tree.map(lambda x: jnp.asarray(rng.normal(0.0, 1.0 / np.sqrt(max(x.shape[0], 2)), x.shape),
+                                                jnp.float32), state.params)
+    params["Dense_2"]["bias"] = jnp.full((1,), 3.0, jnp.float32)
+    return state.replace(params=params)
+
+
+def train(offline_fn, online_fn, steps=400, b=256, start=None):
+    """Train a small net on samples drawn by offline_fn / online_fn(key, b) -> (obs, action),
+    from `start` (default: a fresh net)."""
     hp = density.DensityHParams.create(lr=1e-3)
 
     @jax.jit
-    def run(key):
+    def run(key, state):
         def step(state, k):
             k_off, k_on = jax.random.split(k)
             return density.update(
                 state, batch(*offline_fn(k_off, b)), batch(*online_fn(k_on, b)), hp
             )
 
-        k_init, k_steps = jax.random.split(key)
-        return jax.lax.scan(step, density.init(k_init, cfg), jax.random.split(k_steps, steps))
+        return jax.lax.scan(step, state, jax.random.split(key, steps))
 
-    return run(jax.random.key(0)), hp
+    k_init, k_steps = jax.random.split(jax.random.key(0))
+    return run(k_steps, density.init(k_init, CFG) if start is None else start), hp
 
 
 def uniform_box(lo, hi):
@@ -108,14 +115,21 @@ def uniform_box(lo, hi):
 
 
 def test_same_distribution_gives_ratio_one():
+    """From a net far from w = 1 (w about 3), training on one distribution for both halves
+    brings w to 1 everywhere (and every priority to about 1)."""
     data = uniform_box(-1.0, 1.0)
-    (state, metrics), hp = train(data, data)
+    start = far_from_one(jax.random.key(1))
     obs, act = data(jax.random.key(9), 4096)
-    w = state.config.apply(state.params, obs, act)
+    off_obs, off_act = data(jax.random.key(10), 256)
+    w0 = CFG.apply(start.params, obs, act)
+    assert float(jnp.mean(w0)) > 2.0
+    (state, metrics), hp = train(data, data, start=start)
+    w = CFG.apply(state.params, obs, act)
     assert float(jnp.mean(w)) == pytest.approx(1.0, abs=0.1)
+    assert float(jnp.mean(jnp.abs(w - 1.0))) < 0.1
     assert float(metrics["loss"][-50:].mean()) == pytest.approx(0.0, abs=0.05)  # JS = 0 at w = 1
-    p = density.priorities(state, obs, act, *data(jax.random.key(10), 256), hp)
-    assert float(jnp.mean(p)) == pytest.approx(1.0, abs=0.1)
+    p = density.priorities(state, obs, act, off_obs, off_act, hp)
+    assert float(jnp.mean(jnp.abs(p - 1.0))) < 0.05
 
 
 def test_disjoint_regions_push_ratio_up_and_down():
@@ -134,7 +148,8 @@ def test_disjoint_regions_push_ratio_up_and_down():
     off_p = density.priorities(
         state, *offline(jax.random.key(6), 256), *offline(jax.random.key(5), 256), hp
     )
-    assert float(jnp.mean(on_p)) > float(jnp.mean(off_p))
+    # an untrained net (w = 1 up to its 3e-3 output init) gives priorities of 1 to both
+    assert float(jnp.mean(on_p)) > 1.5 and float(jnp.mean(off_p)) < 0.97
 
 
 def test_vmap_over_runs():

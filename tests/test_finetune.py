@@ -1,19 +1,22 @@
 """Fine-tuning loop: a sweep equals separate runs; resume equals an uninterrupted run."""
 
+import functools
 from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import jax.numpy as jnp
+import npref
 import numpy as np
 import pytest
 from npref import arrays
 
-from upq_jax import pytree
+from upq_jax import pytree, replay
 from upq_jax.agents import upq
 from upq_jax.checkpoint import Checkpointer
 from upq_jax.envs import make_env
 from upq_jax.envs.mujoco_backend import rows_to_f64
 from upq_jax.networks import AgentSpec
+from upq_jax.optim import adam_init
 from upq_jax.replay import density
 from upq_jax.training import finetune as F
 from upq_jax.training import runner
@@ -39,27 +42,94 @@ def hp(beta):
     return F.FinetuneHParams(upq.UPQHParams.create(3, beta=beta), density.DensityHParams.create())
 
 
+@functools.partial(jax.jit, static_argnums=(4,))
+def one_run_epoch(state, hp, offline, n_chunks, loop=LOOP):
+    """One run's epoch without the runs axis: `collect` then `train`, un-vmapped."""
+    state, stats = F.collect(state, offline, ENV, loop)
+    state, m = F.train(state, hp, offline, n_chunks, loop)
+    return state, {**stats, **m}
+
+
 def test_sweep_equals_separate_runs():
+    """Two epochs (the first with 2 update chunks) of a 2-run sweep, the vmapped program, against
+    each run's un-vmapped collect and train: same states (agent, density net, replay, env, keys)
+    and metrics; the agents took 2 x + 1 x `updates` steps."""
     betas = [0.1, 0.0]
     keys = jax.random.split(jax.random.key(1), 2)
     epoch = F.make_epoch_fn(ENV, LOOP)
-    together = F.init_runs(keys, AGENT, OFF, ENV, LOOP, capacity=200, density_hidden=(32, 32))
-    hps = pytree.stack([hp(b) for b in betas])
+    start = F.init_runs(keys, AGENT, OFF, ENV, LOOP, capacity=200, density_hidden=(32, 32))
+    together = start
     for n_chunks in (2, 1):
-        together, m = epoch(together, hps, OFF, n_chunks)
+        together, m = epoch(together, pytree.stack([hp(b) for b in betas]), OFF, n_chunks)
     for r in range(2):
-        alone = F.init_runs(keys[r : r + 1], AGENT, OFF, ENV, LOOP, capacity=200, density_hidden=(32, 32))
+        alone = pytree.index(start, r)
         for n_chunks in (2, 1):
-            alone, ma = epoch(alone, pytree.stack([hp(betas[r])]), OFF, n_chunks)
-        mine, ref = pytree.index(together, r), pytree.index(alone, 0)
-        for a, b in zip(arrays(mine.replace(env=None)), arrays(ref.replace(env=None)), strict=True):
+            alone, ma = one_run_epoch(alone, hp(betas[r]), OFF, n_chunks)
+        mine = pytree.index(together, r)
+        assert int(mine.agent.step) == int(alone.agent.step) == 3 * LOOP.updates
+        for a, b in zip(arrays(mine.replace(env=None)), arrays(alone.replace(env=None)), strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
         # C MuJoCo's float64 state travels as raw bits: compare it as float64
-        np.testing.assert_allclose(rows_to_f64(mine.env.physics.rows), rows_to_f64(ref.env.physics.rows),
+        np.testing.assert_allclose(rows_to_f64(mine.env.physics.rows), rows_to_f64(alone.env.physics.rows),
                                    rtol=1e-4, atol=1e-5)
-        np.testing.assert_allclose(m["critic_loss"][r], ma["critic_loss"][0], rtol=1e-4)
+        assert set(ma) == set(m)
+        for k in ma:
+            np.testing.assert_allclose(m[k][r], ma[k], rtol=1e-4, atol=1e-6, err_msg=k)
     assert int(together.replay.count[0]) == 2 * LOOP.env_steps
     assert np.all(np.asarray(m["online_fraction"]) > 0)
+    assert not np.allclose(m["target_mean"][0], m["target_mean"][1])  # the betas make the runs differ
+
+
+def step_density(obs_dim, action_dim, hidden=(4, 4)):
+    """Density-net parameters with w(s, a) = 3 max(s_0, 0): zero for s_0 < 0, unbounded above."""
+    net = density.DensityConfig(obs_dim, action_dim, hidden)
+    shapes = jax.eval_shape(lambda k: density.init(k, net).params, jax.random.key(0))
+    params = jax.tree.map(lambda x: np.zeros(x.shape, np.float32), shapes)
+    params["Dense_0"]["kernel"][0, 0] = 3.0
+    params["Dense_1"]["kernel"][0, 0] = 1.0
+    params["Dense_2"]["kernel"][0, 0] = 1.0
+    params = jax.tree.map(jnp.asarray, params)
+    return density.DensityState(params, adam_init(params), net)
+
+
+def test_train_step_writes_density_priorities_of_the_net_before_its_update():
+    """One balanced-replay step: the sampled indices get clip(w^(1/T) / mean_offline(w^(1/T)),
+    0.001, 1000) from the density net before that step's update, w on the RL batch and the mean
+    over the step's offline density batch; both clips are reached; nothing else is written."""
+    m, c, n_on = 200, 64, 40
+    rng = np.random.default_rng(3)
+    rows = jax.tree.map(np.array, offline_data(m + n_on))
+    rows.obs[:m, 0] = rng.normal(size=m)  # offline: w = 0 for about half, of order one for the rest
+    rows.obs[m:, 0] = rng.uniform(1e7, 2e7, n_on)  # online: w far above the offline mean
+    offline, online = (jax.tree.map(lambda x, sl=sl: jnp.asarray(x[sl]), rows) for sl in (slice(m), slice(m, None)))
+    rep = replay.add(replay.init(offline, c, steps_per_epoch=n_on), online)
+    dens = step_density(SPEC.obs_dim, SPEC.action_dim)
+    hps = F.FinetuneHParams(upq.UPQHParams.create(3), density.DensityHParams.create(lr=0.5, temperature=2.0))
+    loop = F.LoopConfig(batch_size=64, density_batch_size=32)
+    key = jax.random.key(4)
+    (_, new_dens, new_rep), metrics = jax.jit(F._train_step, static_argnums=(3,))((AGENT, dens, rep), key, hps, loop)
+
+    k_rl, k_off, _, _ = jax.random.split(key, 4)
+    batch, idx = replay.sample(rep, k_rl, loop.batch_size, "balanced")
+    off, _ = replay.sample_offline(rep, k_off, loop.density_batch_size)
+    idx = np.asarray(idx)
+
+    def ref_priorities(params):
+        w = lambda t: npref.density_w(params, t.obs, t.action) ** 0.5  # noqa: E731
+        return np.clip(w(batch) / (w(off).mean() + 1e-10), 1e-3, 1e3)
+
+    want = ref_priorities(dens.params)
+    assert (want == 1e-3).any() and (want == 1e3).any() and ((want > 1e-3) & (want < 1e3)).any()
+    flat_before = np.asarray(rep.priorities).reshape(-1)
+    expect = flat_before.copy()
+    expect[idx] = want  # numpy assigns repeated indices in order: the last occurrence wins
+    np.testing.assert_allclose(np.asarray(new_rep.priorities).reshape(-1), expect, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(new_rep.block_sums), np.asarray(new_rep.priorities).sum(1), rtol=1e-5)
+    assert float(new_rep.max_priority) == max(float(rep.max_priority), 1e3)
+    after = ref_priorities(new_dens.params)
+    middle = (want > 1e-3) & (want < 1e3)
+    assert np.abs(after[middle] - want[middle]).max() > 1e-2  # the updated net would give other values
+    np.testing.assert_allclose(float(metrics["priority_mean"]), want.mean(), rtol=1e-5)
 
 
 @pytest.mark.parametrize("sampling", ["uniform", "symmetric"])

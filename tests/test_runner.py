@@ -101,7 +101,8 @@ def test_params_file_round_trip_and_errors(tmp_path):
     params = {"a": {"k": np.arange(6, dtype=np.float32).reshape(2, 3)}, "b": np.float32(2.0)}
     save_params(tmp_path / "p.msgpack", params, {"x": 1})
     back, meta = load_params(tmp_path / "p.msgpack")
-    np.testing.assert_array_equal(back["a"]["k"], params["a"]["k"]) and meta == {"x": 1}
+    np.testing.assert_array_equal(back["a"]["k"], params["a"]["k"])
+    assert float(back["b"]) == 2.0 and meta == {"x": 1}
     with pytest.raises(FileNotFoundError, match="no such parameter file"):
         load_params(tmp_path / "missing.msgpack")
     write_atomic(tmp_path / "bad.msgpack", b"\x00garbage")

@@ -1,4 +1,5 @@
-"""The UPQ update (Eq. 3-6): targets against numpy, sweeps by vmap, no recompiles, bad input."""
+"""The UPQ update (Eq. 3-6): targets against numpy, sweeps by vmap, no recompiles, bad input
+(the whole update against numpy, and N = 1 against plain SAC: test_updates_numpy.py)."""
 
 import jax
 import jax.numpy as jnp
@@ -117,14 +118,6 @@ def test_repeated_updates_reduce_critic_loss():
     assert np.all(np.isfinite(losses)) and all(np.isfinite(np.asarray(v)).all() for v in m.values())
     assert losses[-20:].mean() < 0.5 * losses[:20].mean()
     assert int(state.step) == 300
-
-
-def test_single_member_is_plain_sac():
-    cfg = upq.UPQConfig(SPEC, 1)
-    state = upq.init(jax.random.key(0), cfg)
-    hp = upq.UPQHParams.create(3, beta=1.0)
-    _, m = jax.jit(upq.update)(state, make_batch(jax.random.key(1)), jax.random.key(2), hp)
-    assert float(m["u_mean"]) == 0.0
 
 
 def test_bad_inputs_give_clear_errors():
