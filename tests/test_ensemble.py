@@ -27,23 +27,33 @@ def test_mixture_std_is_clipped_like_off2onrl():
     np.testing.assert_allclose(std, np.exp(2.0), rtol=1e-6)
 
 
-def test_sampled_actions_match_mixture_moments():
+def test_sampled_actions_match_the_mixture_of_the_members():
+    """Eq. 2 against the mixture itself: pre-tanh samples of `sample_ensemble_action` (many keys)
+    have the mean and variance of numpy draws from (1/N) sum_i N(mu_i, sigma_i^2) of the members'
+    own heads (npref's forward pass), and the actions and log-densities are tanh of them and the
+    change of variables of N(mu_E, std_E) with numpy's moments."""
     spec = AgentSpec(4, 2, (16,))
     params = E.init_members(spec.init_actor, jax.random.key(0), 4)
+    rng = np.random.default_rng(0)
+    out = f"Dense_{len(spec.hidden)}"  # members' means and stds well apart
+    bias = np.concatenate([rng.normal(0.0, 0.8, (4, 2)), rng.uniform(-1.2, -0.3, (4, 2))], 1)
+    params["MLP_0"][out]["bias"] = jnp.asarray(bias, jnp.float32)
     obs = jnp.ones((1, 4))
-    mu_e, std_e = E.ensemble_policy(spec.actor_apply, params, obs)
+    heads = [npref.actor(npref.member(params, i), np.ones((1, 4))) for i in range(4)]
+    mus, stds = np.stack([m[0][0] for m in heads]), np.exp(np.stack([s[1][0] for s in heads]))  # [N, A]
     n = 200_000
-    eps = jax.random.normal(jax.random.key(1), (n, 1, 2))
-    u = mu_e + std_e * eps
-    np.testing.assert_allclose(u.mean(0), mu_e, atol=4 * float(std_e.max()) / np.sqrt(n))
-    np.testing.assert_allclose(u.var(0), std_e**2, rtol=0.02)
-    # The squashed actions: their mean equals E[tanh(u)] by Gauss-Hermite quadrature.
-    actions, logp = D.tanh_gaussian_sample(jax.random.key(2), mu_e, std_e, (n,))
-    x, w = np.polynomial.hermite_e.hermegauss(80)
-    quad = (w[:, None] * np.tanh(np.asarray(mu_e[0]) + np.asarray(std_e[0]) * x[:, None])).sum(0) / w.sum()
-    np.testing.assert_allclose(actions.mean(0)[0], quad, atol=5e-3)
-    assert actions.shape == (n, 1, 2) and logp.shape == (n, 1)
-    assert np.all(np.abs(actions) <= 1.0)
+    pick = rng.integers(0, 4, n)
+    mixture = mus[pick] + stds[pick] * rng.normal(size=(n, 2))  # numpy draws of the mixture
+    sample = jax.jit(jax.vmap(lambda k: E.sample_ensemble_action(spec.actor_apply, params, obs, k)))
+    actions, logp = (np.asarray(x, np.float64) for x in sample(jax.random.split(jax.random.key(1), n)))
+    assert actions.shape == (n, 1, 2) and logp.shape == (n, 1) and np.all(np.abs(actions) < 1.0)
+    u = np.arctanh(actions[:, 0])
+    se = mixture.std(0) / np.sqrt(n)
+    assert np.all(np.abs(u.mean(0) - mixture.mean(0)) < 6 * se), (u.mean(0), mixture.mean(0), se)
+    np.testing.assert_allclose(u.var(0), mixture.var(0), rtol=0.02)
+    mu_e, std_e = npref.mixture_moments(mus, stds)
+    assert np.abs(std_e - stds.mean(0)).max() > 0.05  # the spread of the means counts
+    np.testing.assert_allclose(logp[:, 0], npref.tanh_gaussian_logp(u, mu_e, std_e), rtol=1e-3, atol=1e-3)
 
 
 def test_tanh_gaussian_log_prob_is_change_of_variables():

@@ -338,7 +338,11 @@ def test_registry():
             parse_task(bad)
         msg = str(err.value)
         assert "\n" not in msg and "hopper-medium-replay" in msg and "halfcheetah" in msg
-    for env, (lo, hi) in REF_SCORES.items():
+    # D4RL's reference returns (random, expert), written out here rather than read from the package
+    d4rl = {"halfcheetah": (-280.178953, 12135.0), "hopper": (-20.272305, 3234.3), "walker2d": (1.629008, 4592.3)}
+    assert set(REF_SCORES) == set(d4rl)
+    for env, (lo, hi) in d4rl.items():
+        assert normalized_score(f"{env}-medium-replay", 1234.5) == pytest.approx(100 * (1234.5 - lo) / (hi - lo))
         assert normalized_score(env, lo) == pytest.approx(0.0, abs=1e-9)
         assert normalized_score(f"{env}-medium-v2", hi) == pytest.approx(100.0)
         np.testing.assert_allclose(normalized_score(env, np.array([lo, hi])), [0.0, 100.0], atol=1e-9)
