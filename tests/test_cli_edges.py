@@ -106,6 +106,7 @@ def test_every_run_option_has_a_description():
             assert any(a.option_strings[0].endswith("." + f.name.replace("_", "-")) for a in actions), f.name
 
 
+@pytest.mark.slow  # compiles CQL's update to time it
 def test_the_paper_preset_on_a_cpu_says_how_long_it_takes(tmp_path):
     data, pre, fine = C.preset("paper")
     tiny = dataclasses.replace(pre, n_agents=2, hidden=(8,), batch_size=8)  # 2 x 1M updates, timed fast

@@ -184,6 +184,7 @@ def logged(tmp_path_factory):
     return out
 
 
+@pytest.mark.slow  # the `logged` run: preset test end to end through the CLI
 def test_tidy_csv_of_a_run(logged):
     rows = tracking.read_tidy(logged / "metrics.csv")
     keys = [(r["stage"], r["epoch"], r["run"]) for r in rows]
@@ -200,6 +201,7 @@ def test_tidy_csv_of_a_run(logged):
     assert all(r["return_agents"] is not None for r in pre if r["epoch"] == 2)
 
 
+@pytest.mark.slow
 def test_tensorboard_event_files_read_back(logged):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
     from tensorboard.plugins.hparams import plugin_data_pb2
@@ -225,6 +227,7 @@ def test_tensorboard_event_files_read_back(logged):
             assert hp["beta"].number_value == pytest.approx(beta)
 
 
+@pytest.mark.slow
 def test_wandb_offline_runs_read_back(logged):
     rows = tracking.read_tidy(logged / "metrics.csv")
     files = glob.glob(str(logged / "wandb" / "offline-run-*" / "run-*.wandb"))
