@@ -114,7 +114,7 @@ def test_the_paper_preset_on_a_cpu_says_how_long_it_takes(tmp_path):
     line = cli.cpu_notice(st, steps=2)
     assert line is not None and "\n" not in line
     assert "no GPU" in line and "pretraining 2 CQL agents x 1,000,000 updates takes about" in line
-    assert "fine-tuning 4 runs x 200,000 updates" in line and "--preset quick" in line
+    assert "fine-tuning 4 runs x 200,000 updates on top" in line and "--preset quick" in line
     _, quick_pre, quick_fine = C.preset("quick")
     assert cli.cpu_notice(Stages("hopper-medium", "quick", data, quick_pre, quick_fine, tmp_path / "q")) is None
     (tmp_path / "res" / "pretrain").mkdir(parents=True)

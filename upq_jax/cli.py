@@ -112,7 +112,7 @@ CPU_NOTICE_UPDATES = 1_000_000
 """pretraining of at least this many agent-updates on a machine without GPU gets the time notice"""
 
 
-def cpu_notice(st, steps: int = 10) -> str | None:
+def cpu_notice(st, steps: int = 5) -> str | None:
     """On a machine whose JAX sees no GPU, a pretraining of `CPU_NOTICE_UPDATES` or more
     agent-updates (the paper preset: 4 x 1M) not yet done in the results folder: one line saying
     how long it will take here, from a timing of `steps` CQL updates of its agents, and how to
@@ -133,11 +133,11 @@ def cpu_notice(st, steps: int = 10) -> str | None:
     hours = per_update * total / 3600
     took = f"{hours / 24:.1f} days" if hours >= 48 else f"{hours:.1f} hours"
     fine = st.finetune
-    return (f"[{st.preset}] no GPU: on this machine ({jax.devices()[0].device_kind}, {os.cpu_count()} cores) "
-            f"pretraining {cfg.n_agents} CQL agents x {total:,} updates takes about {took} "
-            f"({per_update:.3f} s per update of the {cfg.n_agents} agents, timed now), and fine-tuning "
-            f"{len(fine.betas) * fine.seeds} runs x {fine.epochs * fine.updates_per_epoch:,} updates comes on top; "
-            "`make run PRESET=quick` (--preset quick) finishes in minutes, NOT comparable to the paper")
+    return (f"[{st.preset}] no GPU: pretraining {cfg.n_agents} CQL agents x {total:,} updates takes about {took} "
+            f"on this machine ({jax.devices()[0].device_kind}, {os.cpu_count()} cores; {per_update:.3f} s per update "
+            f"of the {cfg.n_agents} agents, timed now), fine-tuning {len(fine.betas) * fine.seeds} runs x "
+            f"{fine.epochs * fine.updates_per_epoch:,} updates on top; `make run PRESET=quick` (--preset quick) "
+            "takes minutes (NOT comparable to the paper)")
 
 
 @dataclasses.dataclass
