@@ -114,6 +114,39 @@ def test_write_tidy_of_a_folder_reads_back(tmp_path):
     assert frame.groupby(["stage", "epoch", "run"]).size().max() == 1 and frame["return"].notna().sum() == 4
 
 
+def test_the_csv_logger_appends_and_survives_a_resume(tmp_path, monkeypatch):
+    """The csv logger's file, through an interrupted and resumed stage, is the table of the
+    folder's metrics.jsonl; epochs whose columns are known are appended, not rewritten."""
+    out = tmp_path / "res"
+    (out / "finetune").mkdir(parents=True)
+    (out / "config.json").write_text(json.dumps({"task": "hopper-medium", "preset": "test"}))
+    grid = [{"beta": 0.01, "seed": 0}, {"beta": 0.0, "seed": 0}]
+    (out / "finetune" / "stage.json").write_text(json.dumps({"runs": grid}))
+    rewrites = []
+    real = tracking.write_tidy
+    monkeypatch.setattr(tracking, "write_tidy", lambda *a, **k: rewrites.append(k) or real(*a, **k))
+
+    def stage(n_epochs, interrupt_at=None, resume=False):
+        tracker = tracking.open_tracker(("csv",), out, "finetune", "hopper-medium", "test", tracking.sweep_runs(grid))
+        loop = _deferred_loop(tmp_path / "loop", n_epochs, [], interrupt_at)
+        loop.metrics_path, loop.on_row = out / "finetune" / "metrics.jsonl", tracker.on_row
+        with tracker:
+            runner.run(loop, {"w": jnp.zeros(3)}, resume=resume)
+
+    with pytest.raises(runner.Interrupted):
+        stage(6, interrupt_at=4)
+    assert [r["epoch"] for r in tracking.read_tidy(out)] == [0, 0, 1, 1, 2, 2, 3, 3]
+    # epoch 0 (the evaluation alone) and epoch 1 (training metrics too) bring new columns; 2, 3 are appended
+    assert rewrites == [{"parquet": False}, {"parquet": False}, {}]
+    rewrites.clear()
+    stage(6, resume=True)  # from the checkpoint after epoch 4
+    assert rewrites == [{"parquet": False}, {}]  # resumed (its first epoch), then the end; 5 and 6 appended
+    got = tracking.read_tidy(out)
+    assert [(r["epoch"], r["run"]) for r in got] == [(e, i) for e in range(7) for i in range(2)]
+    assert got == tracking.read_tidy(tracking.write_tidy(tmp_path / "res")[0])  # = the table of metrics.jsonl
+    assert [r["return"] for r in got if r["run"] == 1] == [100 * e for e in range(7)]
+
+
 def test_log_kinds_and_missing_packages(monkeypatch):
     from upq_jax import config as C
 

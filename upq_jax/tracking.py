@@ -10,13 +10,15 @@ return, wall_s) repeats in each run's row. Pretraining's runs are its N CQL agen
 as in metrics.jsonl (fine-tuning's epoch 0: the pretrained policy, a row of its own).
 env_steps counts online steps (0 in pretraining).
 
-Loggers (`--log`): ``csv`` writes the table as ``metrics.csv`` in the results folder (and
-``metrics.parquet`` where pandas and a Parquet engine are installed), rebuilt from the stages'
-metrics.jsonl after each epoch, so a resumed or older folder gets the same file
-(`write_tidy`); ``tensorboard`` writes one event folder per stage and run under
-``tensorboard/<stage>/<run label>`` with the run's fields as hparams; ``wandb`` opens one W&B
-run per stage and run (config: task, stage, method, beta, seed and the stage's settings; group
-``<task>/<preset>``). The x axis of both is env_steps in fine-tuning and the epoch in pretraining.
+Loggers (`--log`): ``csv`` writes the table as ``metrics.csv`` in the results folder, one
+epoch's rows appended at a time (the file is rewritten whole, atomically, when a stage starts
+or resumes, when new columns appear and when the stage ends), and ``metrics.parquet`` when a
+stage ends, where pandas and a Parquet engine are installed; `write_tidy` makes both from a
+folder's metrics.jsonl files alone (an older folder, say); ``tensorboard`` writes one event
+folder per stage and run under ``tensorboard/<stage>/<run label>`` with the run's fields as
+hparams; ``wandb`` opens one W&B run per stage and run (config: task, stage, method, beta,
+seed and the stage's settings; group ``<task>/<preset>``). The x axis of both is env_steps in
+fine-tuning and the epoch in pretraining.
 """
 
 from __future__ import annotations
@@ -122,18 +124,24 @@ def parquet_engine() -> str | None:
     return next((e for e in ("pyarrow", "fastparquet") if importlib.util.find_spec(e) is not None), None)
 
 
-def write_tidy(out: str | os.PathLike) -> list[Path]:
-    """Rewrite ``out/metrics.csv`` (and ``out/metrics.parquet`` with a Parquet engine) from the
-    folder's metrics.jsonl files, each atomically; returns the paths written."""
-    out = Path(out)
-    rows = folder_rows(out)
-    cols = columns(rows)
+def _csv(rows: list[dict[str, Any]], cols: list[str], header: bool) -> str:
     text = io.StringIO()
     writer = csv.DictWriter(text, cols, lineterminator="\n")
-    writer.writeheader()
+    if header:
+        writer.writeheader()
     writer.writerows({k: "" if v is None else v for k, v in r.items()} for r in rows)
-    written = [write_atomic(out / "metrics.csv", text.getvalue())]
-    engine = parquet_engine()
+    return text.getvalue()
+
+
+def write_tidy(out: str | os.PathLike, rows: list[dict[str, Any]] | None = None, parquet: bool = True) -> list[Path]:
+    """Rewrite ``out/metrics.csv`` (and with `parquet`, ``out/metrics.parquet`` where a Parquet
+    engine is installed) atomically from `rows`, by default the folder's (`folder_rows`);
+    returns the paths written."""
+    out = Path(out)
+    rows = folder_rows(out) if rows is None else rows
+    cols = columns(rows)
+    written = [write_atomic(out / "metrics.csv", _csv(rows, cols, header=True))]
+    engine = parquet_engine() if parquet else None
     if engine is not None:
         import pandas as pd
 
@@ -179,16 +187,41 @@ def _scalars(row: dict[str, Any]) -> dict[str, float]:
 
 # ----------------------------------------------------------------------------- loggers
 class CsvLogger:
-    """``metrics.csv`` (and Parquet) of the whole results folder, rebuilt after each epoch."""
+    """The results folder's ``metrics.csv``, this stage's rows appended an epoch at a time (see
+    the module docstring); Parquet at the end."""
 
-    def __init__(self, out: Path):
-        self.out = out
+    def __init__(self, out: Path, stage: str, task: str):
+        self.out, self.stage, self.task = out, stage, task
+        self.cols: list[str] | None = None
+        self.first: int | None = None  # the first epoch this process logs (rows before it: metrics.jsonl's)
+        self.mine: list[dict[str, Any]] = []
+
+    def _rows(self) -> list[dict[str, Any]]:
+        """The folder's rows: the other stages' from their metrics.jsonl, this one's before
+        `first` from its own, then those logged here."""
+        rows = []
+        for stage in STAGES:
+            if stage != self.stage:
+                rows += stage_rows(self.out, stage, self.task)
+            else:
+                rows += [r for r in stage_rows(self.out, stage, self.task) if r["epoch"] < self.first] + self.mine
+        return rows
 
     def log(self, rows: list[dict[str, Any]]) -> None:
-        write_tidy(self.out)
+        if self.first is None:
+            self.first = rows[0]["epoch"]
+        self.mine += rows
+        if self.cols is not None and all(k in self.cols for r in rows for k in r):
+            with (self.out / "metrics.csv").open("a", newline="") as f:
+                f.write(_csv(rows, self.cols, header=False))
+            return
+        everything = self._rows()
+        write_tidy(self.out, everything, parquet=False)
+        self.cols = columns(everything)
 
     def close(self) -> None:
-        pass
+        if self.mine:
+            write_tidy(self.out, self._rows())
 
 
 class TensorBoardLogger:
@@ -307,7 +340,7 @@ def open_tracker(kinds: tuple[str, ...], out: str | os.PathLike, stage: str, tas
     try:
         for kind in kinds:
             if kind == "csv":
-                loggers.append(CsvLogger(out))
+                loggers.append(CsvLogger(out, stage, task))
             elif kind == "tensorboard":
                 loggers.append(TensorBoardLogger(out / "tensorboard" / stage, runs, fields,
                                                  "return" if stage == "finetune" else "return_ensemble"))
