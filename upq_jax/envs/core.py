@@ -101,22 +101,25 @@ class Env:
         physics = self.impl.init(qpos, qvel)
         return self._initial(physics, jax.random.split(key, jnp.shape(qpos)[0]))
 
-    def step(self, state: EnvState, action) -> tuple[EnvState, Transition]:
+    def step(self, state: EnvState, action, active=None) -> tuple[EnvState, Transition]:
         """action [B, A] -> (state, Transition [B]) with auto-reset.
 
         The Transition holds the true next_obs; terminated = unhealthy, truncated = time limit
         and not terminated. Finished envs restart from fresh noise drawn from state.key.
+        `active` [B] bool (default all): envs that are False are held, their state (keys too)
+        unchanged and their transition a zero reward that ends nothing; the mujoco backend skips
+        their physics (evaluations hold the envs whose episode has ended).
         """
-        pending = self._before(state, action)
+        pending = self._before(state, action, active)
         return self._after(pending, self.impl.step(state.physics, pending.action, *pending.physics_args))
 
-    def step_begin(self, state: EnvState, action) -> PendingStep:
+    def step_begin(self, state: EnvState, action, active=None) -> PendingStep:
         """`step` in two halves: `step_end(step_begin(state, action))` equals `step(state,
         action)`. The mujoco backend's begin starts the physics on a host thread and returns at
         once, so device work ordered between the halves (`jax.lax.optimization_barrier` over
         the pending step and that work's inputs, then over its outputs) runs beside it; the mjx
         backend steps in `step_begin`."""
-        pending = self._before(state, action)
+        pending = self._before(state, action, active)
         begin = getattr(self.impl, "step_begin", self.impl.step)
         return pending.replace(physics_out=begin(state.physics, pending.action, *pending.physics_args))
 
@@ -125,12 +128,15 @@ class Env:
         end = getattr(self.impl, "step_end", lambda out: out)
         return self._after(pending, end(pending.physics_out))
 
-    def _before(self, state: EnvState, action) -> PendingStep:
+    def _before(self, state: EnvState, action, active=None) -> PendingStep:
         action = jnp.asarray(action, jnp.float32)
         at_limit = state.t + 1 >= self.max_episode_steps
         keys, sub = _split(state.key)
         q0, v0 = self._sample_init(sub)
-        return PendingStep(state, action, keys, (at_limit, q0, v0), None)
+        if active is None:
+            return PendingStep(state, action, keys, (at_limit, q0, v0), None)
+        active = jnp.asarray(active, bool)
+        return PendingStep(state, action, keys, (at_limit & active, q0, v0, active), None)
 
     def _after(self, pending: PendingStep, physics_out) -> tuple[EnvState, Transition]:
         state, action = pending.state, pending.action
@@ -164,6 +170,13 @@ class Env:
             terminated=terminated,
             truncated=truncated,
         )
+        if len(pending.physics_args) == 4:  # held envs keep their state and end nothing
+            active = pending.physics_args[3]
+            hold = lambda new, old: jnp.where(active.reshape(active.shape + (1,) * (new.ndim - 1)), new, old)  # noqa: E731
+            keys = jax.random.wrap_key_data(hold(jax.random.key_data(pending.keys), jax.random.key_data(state.key)))
+            new_state = jax.tree.map(hold, new_state.replace(key=None), state.replace(key=None)).replace(key=keys)
+            transition = transition.replace(reward=jnp.where(active, reward, 0.0), terminated=terminated & active,
+                                            truncated=truncated & active)
         return new_state, transition
 
     def qpos_qvel(self, state: EnvState):

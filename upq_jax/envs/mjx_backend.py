@@ -126,10 +126,12 @@ class MjxBackend:
             qacc_warmstart=sel(d0.qacc_warmstart, data.qacc_warmstart),
         )
 
-    def step(self, data: mjx.Data, action, truncate, qpos0, qvel0):
+    def step(self, data: mjx.Data, action, truncate, qpos0, qvel0, active=None):
         """One env step with auto-reset (see `Env.step`): action [B, A], truncate [B], reset
         state qpos0 [B, nq] / qvel0 [B, nv] -> (data, qpos [B, nq], qvel [B, nv] after the step,
-        reward [B], terminated [B], qpos, qvel of the returned data after the auto-reset)."""
+        reward [B], terminated [B], qpos, qvel of the returned data after the auto-reset).
+        `active` is accepted for `Env.step`'s held envs, which `Env` restores: a vmapped step
+        costs the same for every env, so none is skipped here."""
         new, reward, terminated = self._physics_step(data, action)
         restarted = self.reset_where(terminated | truncate, new, qpos0, qvel0)
         return restarted, new.qpos, new.qvel, reward, terminated, restarted.qpos, restarted.qvel

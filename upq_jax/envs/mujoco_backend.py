@@ -118,23 +118,24 @@ class MujocoBackend:
             qvel=jnp.asarray(qvel, jnp.float32),
         )
 
-    def step(self, physics: MujocoPhysics, action, truncate, qpos0, qvel0):
+    def step(self, physics: MujocoPhysics, action, truncate, qpos0, qvel0, active=None):
         """One env step with auto-reset, all on the host in one callback (see `Env.step`).
 
         action [B, A]; truncate [B] (the time limit ends the episode at this step); qpos0
-        [B, nq] / qvel0 [B, nv] the start state for envs whose episode ends. Returns (physics,
-        qpos [B, nq], qvel [B, nv] after the step, reward [B], terminated [B], qpos, qvel of
-        the physics returned, i.e. restarted where the episode ended).
+        [B, nq] / qvel0 [B, nv] the start state for envs whose episode ends; active [B] (None:
+        all) the envs to step, the others' physics is skipped. Returns (physics, qpos [B, nq],
+        qvel [B, nv] after the step, reward [B], terminated [B], qpos, qvel of the physics
+        returned, i.e. restarted where the episode ended).
         """
-        operand = self._operand(physics, action, truncate, qpos0, qvel0)
+        operand = self._operand(physics, action, truncate, qpos0, qvel0, active)
         return self._unpack(jax.pure_callback(self._host_step, self._out_shapes(action.shape[0]), operand,
                                               vmap_method="broadcast_all"))
 
-    def step_begin(self, physics: MujocoPhysics, action, truncate, qpos0, qvel0) -> jax.Array:
+    def step_begin(self, physics: MujocoPhysics, action, truncate, qpos0, qvel0, active=None) -> jax.Array:
         """`step`'s host work started on a worker thread: its callback returns at once with a
         ticket [B] (int32) for `step_end`, so device work ordered between the two runs while the
         host steps the physics."""
-        operand = self._operand(physics, action, truncate, qpos0, qvel0)
+        operand = self._operand(physics, action, truncate, qpos0, qvel0, active)
         ticket = jax.ShapeDtypeStruct(operand.shape[:1], jnp.int32)
         return jax.pure_callback(self._host_begin, ticket, operand, vmap_method="broadcast_all")
 
@@ -143,12 +144,13 @@ class MujocoBackend:
         return self._unpack(jax.pure_callback(self._host_end, self._out_shapes(ticket.shape[0]), ticket,
                                               vmap_method="broadcast_all"))
 
-    def _operand(self, physics: MujocoPhysics, action, truncate, qpos0, qvel0) -> jax.Array:
-        """One operand (the rows, then the float32 bits of action, truncate, qpos0, qvel0): the
-        callback converts each operand into a jax Array before it runs, which costs more per
-        operand than the copy."""
+    def _operand(self, physics: MujocoPhysics, action, truncate, qpos0, qvel0, active=None) -> jax.Array:
+        """One operand (the rows, then the float32 bits of action, a flag, qpos0, qvel0; the flag
+        is 1 for truncate, 2 for a held env, else 0): the callback converts each operand into a
+        jax Array before it runs, which costs more per operand than the copy."""
         b = action.shape[0]
-        packed_in = jnp.concatenate([action, truncate[:, None].astype(jnp.float32), qpos0, qvel0], axis=1)
+        flag = truncate.astype(jnp.float32) if active is None else jnp.where(active, truncate.astype(jnp.float32), 2.0)
+        packed_in = jnp.concatenate([action, flag[:, None], qpos0, qvel0], axis=1)
         return jnp.concatenate([physics.rows.reshape(b, -1), jax.lax.bitcast_convert_type(packed_in, jnp.uint32)],
                                axis=1)
 
@@ -274,7 +276,7 @@ class MujocoBackend:
 
     def _host_step(self, operand):
         """operand uint32 [..., 2 nstate + A + 1 + nq + nv]: the state rows [nstate, 2], then the
-        float32 bits of (action, truncate, reset qpos, reset qvel) -> (rows [..., nstate, 2],
+        float32 bits of (action, flag, reset qpos, reset qvel; `_operand`) -> (rows [..., nstate, 2],
         f32 [..., 2 (nq + nv) + 2]: qpos, qvel, reward, terminated, then qpos, qvel after the
         auto-reset). The callback passes a jax Array: it becomes a numpy view first, so that no
         numpy call below dispatches a JAX op."""
@@ -284,7 +286,8 @@ class MujocoBackend:
         n, nq, nv, nu = math.prod(lead), self.nq, self.nv, self.nu
         rows = rows_to_f64(rows.reshape(n, self.nstate, 2))
         packed = packed.reshape(n, -1)
-        action, truncate = packed[:, :nu], packed[:, nu] > 0.5
+        action, flag = packed[:, :nu], packed[:, nu]
+        truncate, held = (flag > 0.5) & (flag < 1.5), flag > 1.5
         qs, vs = (
             slice(self._qpos_off, self._qpos_off + nq),
             slice(self._qvel_off, self._qvel_off + nv),
@@ -293,7 +296,7 @@ class MujocoBackend:
         with lock:
             batch.state[:] = rows
             batch.ctrl[:] = action
-            batch.step(nstep=self.spec.frame_skip)
+            batch.step(ids=np.flatnonzero(~held) if held.any() else None, nstep=self.spec.frame_skip)
             new = batch.state.copy()
         qpos, qvel = new[:, qs], new[:, vs]
         reward = self.spec.reward(rows[:, qs][:, 0], qpos[:, 0], action, self.dt, np)
@@ -301,7 +304,7 @@ class MujocoBackend:
         out = np.empty((n, 2 * (nq + nv) + 2), np.float32)
         out[:, :nq], out[:, nq : nq + nv] = qpos, qvel
         out[:, nq + nv], out[:, nq + nv + 1] = reward, terminated
-        done = terminated | truncate
+        done = (terminated | truncate) & ~held
         if done.any():  # restart from the given float32 state, made float64 exactly
             fresh = np.broadcast_to(self._row0_f64, (int(done.sum()), self.nstate)).copy()
             fresh[:, qs] = packed[done, nu + 1 : nu + 1 + nq]

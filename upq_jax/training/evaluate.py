@@ -46,10 +46,11 @@ def rollout_tally(carry: tuple, state, tr) -> tuple:
 
 
 def rollout_steps(env, act_fn: Callable, params, carry: tuple, steps: int) -> tuple:
-    """`steps` env steps of the policy from a rollout carry (a `lax.scan`)."""
+    """`steps` env steps of the policy from a rollout carry (a `lax.scan`); envs whose episode
+    has ended are held (`Env.step`'s active: the mujoco backend skips their physics)."""
 
     def body(carry, _):
-        state, tr = env.step(carry[0], act_fn(params, carry[0].obs))
+        state, tr = env.step(carry[0], act_fn(params, carry[0].obs), carry[3])
         return rollout_tally(carry, state, tr), None
 
     return jax.lax.scan(body, carry, None, length=steps)[0] if steps else carry

@@ -154,11 +154,10 @@ def collect(state: FinetuneState, offline: Transition, env, loop: LoopConfig, ev
         if n_eval:  # tanh(mu_E), the evaluation policy
             action = jnp.concatenate([action, deterministic_ensemble_action(spec.actor_apply, actor,
                                                                             env_state.obs[n:])])
-        new_env, tr = env.step(env_state, action)
-        if length > loop.env_steps:  # hold the collection envs once their steps are done
-            moving = (jnp.arange(n + n_eval) >= n) | (t < loop.env_steps)
-            new_env = jax.tree.map(lambda x, y: jnp.where(moving.reshape((-1,) + (1,) * (x.ndim - 1)), x, y),
-                                   new_env, env_state)
+        # held (their physics skipped): the collection envs once their steps are done, and the
+        # evaluation envs whose episode has ended
+        active = jnp.concatenate([jnp.broadcast_to(t < loop.env_steps, (n,)), acc[3]]) if n_eval else None
+        new_env, tr = env.step(env_state, action, active)
         if n_eval:
             acc = rollout_tally(acc, None, jax.tree.map(lambda x: x[n:], tr))
         done = tr.terminated[:n] | tr.truncated[:n]
@@ -236,7 +235,7 @@ def train(state: FinetuneState, hp: FinetuneHParams, offline: Transition, n_chun
 
         def step_beside_eval(carry, k):
             inner, rollout = carry
-            pending = env.step_begin(rollout[0], act(actor, rollout[0].obs))
+            pending = env.step_begin(rollout[0], act(actor, rollout[0].obs), rollout[3])
             pending, inner = jax.lax.optimization_barrier((pending, inner))  # the physics starts first
             inner, m = step(inner, k)
             pending, inner = jax.lax.optimization_barrier((pending, inner))  # and is awaited after
