@@ -15,6 +15,7 @@ differs stops with an error unless ``force`` is set (then it and the stages afte
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import jax
@@ -47,7 +48,7 @@ def stage_pretrain(st: Stages, dataset: Dataset, info: DatasetInfo, log: Log = p
     if done:
         return ens_path
     env = make_env(st.task, cfg.backend)
-    spec = AgentSpec(env.obs_dim, env.action_dim, cfg.hidden)
+    spec = AgentSpec(env.obs_dim, env.action_dim, cfg.hidden, cfg.precision)
     ccfg = cql.CQLConfig(spec, cfg.num_random, cfg.with_lagrange, cfg.deterministic_backup,
                          cfg.next_actions_at, cfg.bc_steps)
     hp = cql.CQLHParams.create(env.action_dim, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr,
@@ -123,6 +124,7 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
     if done:
         return d
     spec, params, _ = pretrain.load_ensemble(ensemble_path)
+    spec = dataclasses.replace(spec, precision=cfg.precision)
     n = int(params["log_alpha"].shape[0])
     agent = upq.from_members(upq.UPQConfig(spec, n, cfg.target), params["actor"], params["critic"],
                              init_alpha=cfg.init_alpha)
@@ -152,7 +154,7 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
     mesh = default_mesh(len(runs))
     train_fn = F.make_epoch_fn(env, loop_cfg, mesh=mesh)
     train_eval_fn = F.make_epoch_fn(env, loop_cfg, mesh=mesh, evaluate=True)
-    eval_fn = F.make_eval_fn(env, spec, cfg.eval_episodes, mesh=mesh)
+    eval_fn = F.make_eval_fn(env, spec, cfg.final_eval_episodes, mesh=mesh)  # the final policy's
     env_name = parse_task(st.task)[0]
     where = f"{mesh.size} devices" if mesh is not None else f"1 {jax.default_backend()} device"
     log(f"[finetune] {len(runs)} runs (betas {list(cfg.betas)} x {cfg.seeds} seeds; runs of one seed share "
