@@ -7,15 +7,14 @@ metadata/* holds scalars or small arrays (datasets or attributes).
 
 from __future__ import annotations
 
-import contextlib
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import h5py
 import numpy as np
 
+from upq_jax.checkpoint import atomic_path
 from upq_jax.data.dataset import DatasetError, episode_returns_from_rows, return_stats
 from upq_jax.envs import parse_task
 from upq_jax.version import __version__
@@ -204,36 +203,16 @@ def write_d4rl(
     checked = check_arrays(_flatten(arrays), path)
     reserved = {GENERATOR_KEY, "n_transitions", "complete"}
     extra = {k: v for k, v in _flatten(metadata or {}).items() if k not in reserved}
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        with h5py.File(tmp, "w") as f:
-            for key, a in checked.items():
-                f.create_dataset(key, data=a)
-            meta = f.create_group("metadata")
-            for key, value in extra.items():
-                meta.create_dataset(key, data=value)
-            meta[GENERATOR_KEY] = __version__
-            meta["n_transitions"] = len(checked["observations"])
-            f.flush()
-            meta["complete"] = True
-        fd = os.open(tmp, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
-    if os.name == "posix":
-        fd = os.open(path.parent, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
+    with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+        for key, a in checked.items():
+            f.create_dataset(key, data=a)
+        meta = f.create_group("metadata")
+        for key, value in extra.items():
+            meta.create_dataset(key, data=value)
+        meta[GENERATOR_KEY] = __version__
+        meta["n_transitions"] = len(checked["observations"])
+        f.flush()
+        meta["complete"] = True
     return path
 
 
