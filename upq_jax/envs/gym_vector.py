@@ -32,24 +32,16 @@ from gymnasium.vector.utils import batch_space
 from upq_jax.envs.core import DEFAULT_BACKEND, Env, EnvState, make_env
 
 
-def _keep(mask, old, new):
-    """Per env (leading axis): `old` where mask, else `new`."""
-    return jax.tree.map(lambda o, n: jnp.where(mask.reshape(mask.shape + (1,) * (n.ndim - 1)), o, n), old, new)
-
-
 @functools.cache
 def _programs(env: Env):
     """(reset, reset_to, step) jitted once per Env."""
 
     def step(state: EnvState, action, waiting):
         """`waiting` [B]: envs whose episode ended at the previous step (NEXT_STEP mode): they
-        keep their new episode's start state and report it with reward 0."""
-        new, tr = env.step(state, action)
-        new = _keep(waiting, state, new)
+        are held at their new episode's start (`Env.step`'s `active`), reported with reward 0."""
+        new, tr = env.step(state, action, active=~waiting)
         obs = jnp.where(waiting[:, None], state.obs, tr.next_obs)
-        zero = jnp.zeros_like(tr.terminated)
-        return (new, obs, new.obs, jnp.where(waiting, 0.0, tr.reward), jnp.where(waiting, zero, tr.terminated),
-                jnp.where(waiting, zero, tr.truncated))
+        return new, obs, new.obs, tr.reward, tr.terminated, tr.truncated
 
     return (jax.jit(env.reset, static_argnums=1), env.reset_to, jax.jit(step))
 
