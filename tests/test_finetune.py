@@ -80,6 +80,27 @@ def test_sweep_equals_separate_runs():
     assert not np.allclose(m["target_mean"][0], m["target_mean"][1])  # the betas make the runs differ
 
 
+def test_collection_plays_the_stochastic_ensemble_policy():
+    """`collect` writes env_steps transitions whose actions are tanh(mu_E + std_E eps) of the
+    ensemble policy (Eq. 2) at their observations, eps the collection key's normal draws."""
+    st = pytree.index(F.init_runs(jax.random.split(jax.random.key(7), 1), AGENT, OFF, ENV, LOOP, capacity=100,
+                                  density_hidden=(32, 32)), 0)
+    new, stats = jax.jit(F.collect, static_argnums=(2, 3))(st, OFF, ENV, LOOP)
+    t = LOOP.env_steps
+    assert int(new.replay.count) == t and int(new.env_steps) == t
+    obs, act = np.asarray(new.replay.online.obs[:t], np.float64), np.asarray(new.replay.online.action[:t])
+    assert np.abs(act).mean() > 0.3  # sampled actions, not the near-zero means of a fresh actor
+    heads = [npref.actor(npref.member(AGENT.actor, i), obs) for i in range(AGENT.config.n_members)]
+    mu_e, std_e = npref.mixture_moments(np.stack([m for m, _ in heads]), np.exp(np.stack([ls for _, ls in heads])))
+    _, k_collect = jax.random.split(st.key)
+    eps = np.stack([np.asarray(jax.random.normal(k, (1, SPEC.action_dim)))[0]
+                    for k in jax.random.split(k_collect, t)])
+    np.testing.assert_allclose(act, np.tanh(mu_e + std_e * eps), rtol=1e-5, atol=1e-6)
+    on = jax.tree.map(np.asarray, new.replay.online)
+    going_on = ~(on.terminated[: t - 1] | on.truncated[: t - 1])  # one env: step t + 1 starts at step t's s'
+    np.testing.assert_array_equal(on.obs[1:t][going_on], on.next_obs[: t - 1][going_on])
+
+
 def step_density(obs_dim, action_dim, hidden=(4, 4)):
     """Density-net parameters with w(s, a) = 3 max(s_0, 0): zero for s_0 < 0, unbounded above."""
     net = density.DensityConfig(obs_dim, action_dim, hidden)

@@ -191,6 +191,39 @@ def test_finetune_run_alone_equals_its_row_in_the_sweep(tmp_path, hopper_file, c
                 np.testing.assert_allclose(s[k][1], a[k][0], rtol=1e-3, err_msg=f"epoch {s['epoch']} {k}")
 
 
+def test_first_finetune_epoch_runs_first_epoch_multiplier_times_the_updates(tmp_path, hopper_file, monkeypatch):
+    """Off2OnRL's first epoch trains first_epoch_multiplier (10 at the paper's settings) times
+    longer: the runs' agent step counters after each epoch of the fine-tuning stage are
+    3 u, 4 u, 5 u for u updates per epoch and a multiplier of 3."""
+    from upq_jax import config as C
+    from upq_jax.agents import cql
+    from upq_jax.networks import AgentSpec
+    from upq_jax.training import finetune as F
+
+    assert C.FinetuneConfig().first_epoch_multiplier == 10 and C.FinetuneConfig().updates_per_epoch == 1000
+    real, steps = F.make_epoch_fn, []
+
+    def recording(*a, **k):
+        fn = real(*a, **k)
+
+        def wrapped(*args):
+            states, metrics = fn(*args)
+            steps.append(np.asarray(states.agent.step).tolist())
+            return states, metrics
+
+        return wrapped
+
+    monkeypatch.setattr(F, "make_epoch_fn", recording)
+    agents = P.init_agents(jax.random.key(0), cql.CQLConfig(AgentSpec(11, 3, (32, 32))), 2)
+    ens = P.save_ensemble(tmp_path / "ens.msgpack", agents, {"task": "hopper-medium"})
+    u = 7
+    rc, cap = run(["finetune", "--task", "hopper-medium", "--preset", "test", "--data.dataset", str(hopper_file),
+                   "--no-progress", "--ensemble", str(ens), "--out", str(tmp_path / "r"), "--finetune.epochs", "3",
+                   "--finetune.updates-per-epoch", str(u), "--finetune.first-epoch-multiplier", "3"], capsys=None)
+    assert rc == 0
+    assert steps == [[3 * u] * 2, [4 * u] * 2, [5 * u] * 2]
+
+
 def test_pretrain_eval_on_host_gives_the_rows_of_device_eval(tmp_path, hopper_file, capsys):
     """--pretrain.eval-on host (a CPU worker thread beside the next epoch) and device: the same
     rows, evaluations included; switching it or the checkpoint interval keeps the stage cached."""
