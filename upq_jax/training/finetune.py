@@ -149,8 +149,8 @@ def collect(state: FinetuneState, offline: Transition, env, loop: LoopConfig, ev
         # depend on how many evaluation envs step beside it (XLA's CPU GEMMs round by shape)
         mu_e, std_e = ensemble_policy(spec.actor_apply, actor, env_state.obs[:n])
         action, _ = tanh_gaussian_sample(k, mu_e, std_e)
-        if loop.quantize_actions:
-            action = action.astype(jnp.float16).astype(jnp.float32)
+        if loop.quantize_actions:  # an explicit rounding: XLA may drop a float32 -> float16 -> float32 pair
+            action = jax.lax.reduce_precision(action, exponent_bits=5, mantissa_bits=10)
         if n_eval:  # tanh(mu_E), the evaluation policy
             action = jnp.concatenate([action, deterministic_ensemble_action(spec.actor_apply, actor,
                                                                             env_state.obs[n:])])
