@@ -8,7 +8,9 @@ Each dataset is generated into the pipeline's cache (`$UPQ_JAX_DATA_DIR`, reused
 already there and still matches the shipped behaviour policies) from the policies of
 `$UPQ_JAX_POLICY_DIR` or the package. A row holds task, transitions, episodes (a segment ends at
 a terminal or a time-out, as D4RL's files are counted), return_mean, return_std, the normalised
-score, d4rl_return_mean (null where D4RL publishes none), their ratio, seconds and device.
+score, d4rl_return_mean (null where D4RL publishes none), their ratio, seconds, device and the
+sha256 of the policy or record behind it; a dataset whose policy is not shipped gets a row of
+nulls saying what is missing.
 """
 
 from __future__ import annotations
@@ -23,6 +25,7 @@ import jax
 from upq_jax.checkpoint import write_json
 from upq_jax.data import d4rl_filename, default_paths, describe
 from upq_jax.data.generate import build_dataset, cache_mismatch
+from upq_jax.data.policies import PolicyNotFoundError
 from upq_jax.envs import D4RL_RETURN_MEANS, DATASET_KINDS, ENV_NAMES, parse_task
 
 ALL = [f"{env}-{kind}" for kind in DATASET_KINDS for env in ENV_NAMES]
@@ -32,10 +35,14 @@ def row(task: str, seed: int = 0) -> dict:
     env_name, kind = parse_task(task)
     path = default_paths()["cache"] / d4rl_filename(env_name, kind)
     t0 = time.perf_counter()
-    if not path.is_file() or cache_mismatch(task, path, seed=seed):
-        build_dataset(task, path, seed=seed, progress=False, log=lambda *_: None)
-    d = describe(path)
     want = D4RL_RETURN_MEANS.get(task)
+    try:
+        if not path.is_file() or cache_mismatch(task, path, seed=seed):
+            build_dataset(task, path, seed=seed, progress=False, log=lambda *_: None)
+    except PolicyNotFoundError as e:  # recorded as missing, with the reason
+        return {"task": task, "transitions": None, "episodes": None, "return_mean": None, "return_std": None,
+                "score_mean": None, "d4rl_return_mean": want, "ratio_to_d4rl": None, "missing": str(e)}
+    d = describe(path)
     return {"task": task, "transitions": d["transitions"], "episodes": d["episodes"],
             "return_mean": round(d["return_mean"], 2), "return_std": round(d["return_std"], 2),
             "score_mean": None if d["score_mean"] is None else round(d["score_mean"], 2),
@@ -57,6 +64,9 @@ def main(argv=None) -> int:
     for task in args.tasks:
         rows.append(row(task, args.seed))
         r = rows[-1]
+        if r["transitions"] is None:
+            print(f"{task:28s} missing: {r['missing']}", flush=True)
+            continue
         print(f"{task:28s} {r['transitions']:>9,} transitions {r['episodes']:>6,} episodes "
               f"return {r['return_mean']:9.1f} +- {r['return_std']:7.1f}  D4RL {r['d4rl_return_mean'] or '-'}"
               f"  ({r['seconds']:.0f} s)", flush=True)
