@@ -80,7 +80,7 @@ def _random_record(steps):
 
 @pytest.fixture(scope="module")
 def medium(policies, tmp_path_factory):
-    """hopper-medium, 2500 rows from 3 streams of 834 steps (the last one cut by 2)."""
+    """hopper-medium, 2500 rows: the complete episodes of 3 streams of 834 + 1000 steps, in order."""
     path = tmp_path_factory.mktemp("medium") / "hopper_medium-v2.hdf5"
     build_dataset("hopper-medium", path, size=2500, num_envs=3, policy_dir=policies, **QUIET)
     rows, meta = read_d4rl(path)
@@ -159,7 +159,7 @@ def test_shapes_dtypes_keys_and_metadata(medium, policies):
     assert meta["policy_sha256"] == file_sha256(policies / "hopper-medium.msgpack")
     assert (meta["env_name"], meta["backend"], meta["seed"]) == ("hopper", "mujoco", 0)
     assert meta["size"] == n
-    assert (meta["num_envs"], meta["steps_per_env"]) == (3, 834)
+    assert (meta["num_envs"], meta["steps_per_env"], meta["recipe"]) == (3, 1834, 2)
     # the observation is the env's function of the stored qpos/qvel
     obs = SPECS["hopper"].obs(rows["infos/qpos"], rows["infos/qvel"], np).astype(np.float32)
     np.testing.assert_array_equal(rows["observations"], obs)
@@ -167,13 +167,14 @@ def test_shapes_dtypes_keys_and_metadata(medium, policies):
 
 def test_env_major_layout_and_episodes_contiguous(medium):
     _, rows, _ = medium
-    n, t = 2500, 834
+    n = 2500
     ends = _episode_ends(rows)
-    # stream cuts (rows 833, 1667 and the trimmed last row 2499) end an episode
-    for cut in (t - 1, 2 * t - 1, n - 1):
-        assert rows["terminals"][cut] or rows["timeouts"][cut]
-    # no 1000-step episodes in 834-step streams: every time-out is a stream cut
-    assert set(np.flatnonzero(rows["timeouts"])) <= {t - 1, 2 * t - 1, n - 1}
+    # complete episodes only: each ends by termination or after exactly 1000 steps (a time-out);
+    # the last row ends the one episode that is cut, at 2500 rows
+    lengths = np.diff(np.concatenate([[-1], ends]))
+    assert ends[-1] == n - 1 and len(ends) > 10
+    assert (rows["terminals"][ends[:-1]] | (lengths[:-1] == 1000)).all()
+    assert (rows["timeouts"][ends[:-1]] == (lengths[:-1] == 1000) & ~rows["terminals"][ends[:-1]]).all()
     # inside an episode each row's next observation is the following row's observation
     inside = np.setdiff1d(np.arange(n - 1), ends)
     nxt, obs = rows["next_observations"], rows["observations"]
@@ -273,7 +274,7 @@ def test_medium_replay_is_the_recorded_buffer(policies, tmp_path):
 def test_dataset_sizes():
     assert dataset_size("hopper", "medium-replay") == 402_000
     assert dataset_size("walker2d", "medium-expert") == 2_000_000
-    assert default_num_envs(1_000_000) == 1000 and default_num_envs(202_000) == 202
+    assert default_num_envs(1_000_000) == 100 and default_num_envs(202_000) == 20
     assert default_num_envs(500) == 1
     assert effective_num_envs(10, 8) == 5 and effective_num_envs(2500, 3) == 3
 

@@ -16,6 +16,9 @@ from upq_jax.envs import D4RL_SIZES, dataset_size, parse_task
 
 KIND_LEVEL = {"random": "random", "medium": "medium", "expert": "expert", "medium-replay": "replay"}
 GENERATOR = "upq_jax"
+RECIPE = 2
+"""the recipe's version: 2 keeps only complete episodes of each stream and makes medium-replay
+from a replay record (files of an older recipe are regenerated)"""
 
 def read_metadata(path: Path) -> dict[str, Any]:
     """metadata/* scalars of an HDF5 file (strings decoded), without reading the rows."""
@@ -35,12 +38,14 @@ def read_metadata(path: Path) -> dict[str, Any]:
 def expected_meta(env_name, kind, size, backend, seed, num_envs, policy_dir) -> dict[str, Any]:
     if kind == "medium-replay":  # the re-simulated buffer: C MuJoCo on the host, one stream
         record, sha = load_replay_record(env_name, policy_dir)
-        return {"generator": GENERATOR, "env_name": env_name, "kind": kind, "size": int(size or record.steps),
+        return {"generator": GENERATOR, "recipe": RECIPE, "env_name": env_name, "kind": kind,
+                "size": int(size or record.steps),
                 "seed": int(seed), "backend": "mujoco", "num_envs": 1, "policy_sha256": sha}
     size = int(size or dataset_size(env_name, kind))
     _, _, pmeta = load_policy(env_name, KIND_LEVEL[kind], policy_dir)
     return {
         "generator": GENERATOR,
+        "recipe": RECIPE,
         "env_name": env_name,
         "kind": kind,
         "size": size,
@@ -78,7 +83,7 @@ def cache_mismatch(
             half = size or D4RL_SIZES["medium"]
             m, x = (expected_meta(env_name, k, half, backend, seed, num_envs, policy_dir)
                     for k in ("medium", "expert"))
-            want = {"env_name": env_name, "kind": kind, "size": 2 * int(half), "seed": int(seed),
+            want = {"recipe": RECIPE, "env_name": env_name, "kind": kind, "size": 2 * int(half), "seed": int(seed),
                     "backend": backend, "policy_sha256": medium_expert_sha(m, x)}
         else:
             want = expected_meta(env_name, kind, size, backend, seed, num_envs, policy_dir)

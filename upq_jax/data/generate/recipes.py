@@ -35,7 +35,7 @@ import jax
 import numpy as np
 
 from upq_jax.data.d4rl import d4rl_filename, read_d4rl, write_d4rl
-from upq_jax.data.generate.cache import GENERATOR, KIND_LEVEL, expected_meta, medium_expert_sha, read_metadata
+from upq_jax.data.generate.cache import GENERATOR, KIND_LEVEL, RECIPE, expected_meta, medium_expert_sha, read_metadata
 from upq_jax.data.generate.rollout import effective_num_envs, rollout
 from upq_jax.data.policies import load_policy, load_replay_record, replay_record_path
 from upq_jax.data.replay_record import resimulate
@@ -76,6 +76,7 @@ def generate_arrays(
     meta: dict[str, Any] = {
         "generator": GENERATOR,
         "generator_version": __version__,
+        "recipe": RECIPE,
         "task": f"{env_name}-{kind}",
         "env_name": env_name,
         "kind": kind,
@@ -83,7 +84,7 @@ def generate_arrays(
         "seed": int(seed),
         "size": size,
         "num_envs": num_envs,
-        "steps_per_env": math.ceil(size / num_envs),
+        "steps_per_env": math.ceil(size / num_envs) + env.max_episode_steps,
         "policy_level": level,
         "policy_file": os.path.basename(pmeta["path"])
         or f"(random init, seed {pmeta['init_seed']})",
@@ -110,7 +111,8 @@ def _medium_replay(env_name: str, size: int | None, seed: int, policy_dir) -> tu
     seconds = time.perf_counter() - t0
     n = len(rows["rewards"])
     meta: dict[str, Any] = {
-        "generator": GENERATOR, "generator_version": __version__, "task": f"{env_name}-medium-replay",
+        "generator": GENERATOR, "generator_version": __version__, "recipe": RECIPE,
+        "task": f"{env_name}-medium-replay",
         "env_name": env_name, "kind": "medium-replay", "backend": "mujoco", "seed": int(seed), "size": n,
         "num_envs": 1, "steps_per_env": n, "policy_level": "replay",
         "policy_file": replay_record_path(env_name, policy_dir).name, "policy_sha256": sha,
@@ -158,6 +160,7 @@ def _medium_expert(env_name, path: Path, size, backend, seed, num_envs, policy_d
     meta = {
         "generator": GENERATOR,
         "generator_version": __version__,
+        "recipe": RECIPE,
         "task": f"{env_name}-medium-expert",
         "env_name": env_name,
         "kind": "medium-expert",

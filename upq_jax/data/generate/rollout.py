@@ -1,6 +1,9 @@
 """The collection engine of dataset generation: E parallel envs (auto-reset) stepping a
 behaviour policy in lock-step inside a jitted `lax.scan` over a chunk of steps, one call per
-chunk, each env's stream stored contiguously (env-major, so episodes are contiguous as in D4RL).
+chunk. As D4RL's data are one env's episodes in sequence, only complete episodes are kept: each
+stream runs one episode length past its share of the rows, its complete episodes are taken in
+order (env-major, so episodes are contiguous) and the whole is cut to exactly `size` rows, so
+that only the very last episode is cut (a time-out unless it terminates), as in D4RL's files.
 
 infos/qpos and infos/qvel (float64) are the state behind each observation: with the mujoco
 backend its exact C MuJoCo state, so `Env.reset_to(qpos, qvel)` + `step` re-simulates a row
@@ -27,8 +30,9 @@ DEFAULT_CHUNK = 50
 
 
 def default_num_envs(size: int) -> int:
-    """min(1000, size // 1000), at least 1: 1000 streams of 1000 steps for a 1M dataset."""
-    return max(1, min(MAX_ENVS, size // 1000))
+    """min(1000, size // 10000), at least 1: 100 streams of 10k steps for a 1M dataset (each
+    stream runs another episode length, 10% more steps than the rows kept)."""
+    return max(1, min(MAX_ENVS, size // 10_000))
 
 
 def effective_num_envs(size: int, num_envs: int | None = None) -> int:
@@ -106,11 +110,11 @@ def rollout(
     progress: bool,
     desc: str,
 ) -> tuple[dict[str, np.ndarray], dict[str, float]]:
-    """Collect `size` rows (D4RL raw layout, env-major, cut) of the policy `params`: E = num_envs
-    streams of T = ceil(size / E) steps, each stored contiguously; a stream's last row is a
-    time-out unless it terminates (the stream is cut there)."""
+    """Collect `size` rows (D4RL raw layout) of the policy `params`: E = num_envs streams of
+    ceil(size / E) + max_episode_steps steps, their complete episodes in order, cut to `size`
+    rows (the module docstring)."""
     e = num_envs
-    t_len = math.ceil(size / e)
+    t_len = math.ceil(size / e) + env.max_episode_steps  # every stream completes its share
     chunk = int(chunk_steps or DEFAULT_CHUNK)
     n_chunks = math.ceil(t_len / chunk)
     chunk = math.ceil(t_len / n_chunks)  # balanced: fewer than n_chunks wasted steps per env
@@ -169,12 +173,12 @@ def rollout(
     timing["collect_s"] = time.perf_counter() - t_start
     timing["collected_rows"] = e * t_len
 
-    flat = {k: v.reshape((e * t_len,) + v.shape[2:])[:size] for k, v in buf.items()}
-    terminals = flat["terminals"]
-    timeouts = flat.pop("truncated").copy()
-    ends = np.minimum(np.arange(1, e + 1, dtype=np.int64) * t_len, size) - 1
-    ends = np.unique(ends[ends >= 0])  # last row of every (cut) stream
-    timeouts[ends] |= ~terminals[ends]
+    done = buf["terminals"] | buf["truncated"]  # [E, T]
+    complete = t_len - np.argmax(done[:, ::-1], axis=1)  # rows of each stream's complete episodes
+    keep = np.concatenate([i * t_len + np.arange(c) for i, c in enumerate(complete)])[:size]
+    flat = {k: v.reshape((e * t_len,) + v.shape[2:])[keep] for k, v in buf.items()}
+    timeouts = flat.pop("truncated")
+    timeouts[-1] |= ~flat["terminals"][-1]  # the last episode is cut at `size` rows
     flat["timeouts"] = timeouts
     return flat, timing
 
