@@ -32,10 +32,11 @@ def test_conservative_gap_matches_numpy(temperature):
     curr_a, next_a = np.tanh(rng.normal(size=(K, B, A))), np.tanh(rng.normal(size=(K, B, A)))
     curr_lp, next_lp = rng.normal(size=(K, B)), rng.normal(size=(K, B))
     f32 = lambda x: jnp.asarray(x, jnp.float32)
-    q_data, q_rand, q_next, q_curr = cql.critic_values(SPEC, critic, batch.obs, batch.next_obs, batch.action,
-                                                       f32(rand_a), f32(next_a), f32(curr_a))
-    gap = cql.conservative_gap(q_data, q_rand, q_next, q_curr, f32(next_lp), f32(curr_lp), A,
-                               jnp.float32(temperature))
+    values = jax.jit(cql.critic_values, static_argnums=0)
+    q_data, q_rand, q_next, q_curr = values(SPEC, critic, batch.obs, batch.next_obs, batch.action,
+                                            f32(rand_a), f32(next_a), f32(curr_a))
+    gap = jax.jit(cql.conservative_gap, static_argnums=6)(q_data, q_rand, q_next, q_curr, f32(next_lp), f32(curr_lp),
+                                                          A, jnp.float32(temperature))
     # numpy: official CQL's cat_q per head, next actions scored at s'.
     obs, nobs = np.asarray(batch.obs, np.float64), np.asarray(batch.next_obs, np.float64)
     ref = []
@@ -95,6 +96,7 @@ def test_cql_gap_opens_on_good_policy_data():
     assert q_data - q_rand > 1.0, (q_data, q_rand)
 
 
+@pytest.mark.slow  # test_evaluate.py checks this evaluation against gymnasium in the fast tier
 def test_pretrain_eval_in_one_batch_equals_each_policy_alone():
     """The (N + 1) E evaluation episodes step in one env batch; each agent's and the ensemble's
     returns equal those of rolling each deterministic policy out on its own."""

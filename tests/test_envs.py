@@ -120,6 +120,7 @@ def mjx_env(name, impl):
     return make_env(name, "mjx", impl=impl)
 
 
+@pytest.mark.slow  # MJX step programs: about a minute each to compile on a 2-core CPU
 @pytest.mark.parametrize("impl", ["jax", "warp"])
 @pytest.mark.parametrize("name", ["hopper", "walker2d"])
 def test_mjx_rollout_parity(name, impl):
@@ -135,7 +136,7 @@ def test_mjx_rollout_parity(name, impl):
         assert first_termination(tr.terminated[e, :n]) == (n if ref["terminated"][e] else None)
 
 
-@pytest.mark.parametrize("impl", ["jax", "warp"])
+@pytest.mark.parametrize("impl", ["jax", pytest.param("warp", marks=pytest.mark.slow)])
 def test_mjx_halfcheetah_short_horizon_parity(impl):
     """HalfCheetah under random actions is chaotic (C MuJoCo itself, started 1e-8 away, leaves
     its own trajectory by O(1) within 50 steps), so float32 MJX is checked from every state of
@@ -178,6 +179,7 @@ print("F64", json.dumps(out))
 """
 
 
+@pytest.mark.slow  # three MJX programs in float64, in a subprocess
 def test_mjx_float64_parity_over_50_steps():
     """MJX at our solver settings in float64 (JAX's x64 mode, a subprocess) follows gymnasium
     within 1e-3 over the first 50 steps of every episode, halfcheetah included, with the same
@@ -289,7 +291,7 @@ def test_termination_autoreset_and_episode_stats():
     np.testing.assert_allclose(np.asarray(state.episode_return), ep_return, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("backend", ["mujoco", "mjx"])
+@pytest.mark.parametrize("backend", ["mujoco", pytest.param("mjx", marks=pytest.mark.slow)])
 def test_jit_vmap_scan(backend):
     """step (and step_begin / step_end) vmapped over a leading runs axis [R, B] inside a jitted
     scan, with truncation."""
@@ -370,6 +372,7 @@ def test_bench_envs_smoke():
     assert rows[0]["compile_s"] > 0 and rows[-1]["compile_s"] is None
 
 
+@pytest.mark.slow
 def test_mjx_warp_vmapped_over_runs_equals_separate_runs():
     """impl "warp" pools contacts over the env batch; vmapped over R runs (as a sweep does) each
     run still steps as it does alone."""

@@ -153,6 +153,7 @@ def test_train_step_writes_density_priorities_of_the_net_before_its_update():
     np.testing.assert_allclose(float(metrics["priority_mean"]), want.mean(), rtol=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sampling", ["uniform", "symmetric"])
 def test_other_sampling_modes_run(sampling):
     loop = F.LoopConfig(env_steps=20, updates=5, batch_size=16, density_batch_size=16, sampling=sampling)
@@ -163,6 +164,7 @@ def test_other_sampling_modes_run(sampling):
         assert float(m["online_fraction"][0]) == pytest.approx(0.5)
 
 
+@pytest.mark.slow  # each evaluation site: its own epoch programs
 @pytest.mark.parametrize("max_steps", [30, 60])
 def test_eval_during_collection_equals_separate_eval(max_steps):
     """Evaluation played beside collection (episodes longer or shorter than the collection):
@@ -181,6 +183,7 @@ def test_eval_during_collection_equals_separate_eval(max_steps):
     np.testing.assert_array_equal(m["train_return_sum"], mp["train_return_sum"])
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("max_steps, n_chunks", [(12, 2), (30, 1)])
 def test_eval_during_training_equals_separate_eval(max_steps, n_chunks):
     """eval_in="train": the episodes step beside the updates (fewer steps than updates, then
@@ -204,6 +207,7 @@ def test_eval_during_training_equals_separate_eval(max_steps, n_chunks):
         F.make_epoch_fn(env, loop, "collect", evaluate=True)
 
 
+@pytest.mark.slow
 def test_host_eval_in_a_worker_thread_equals_device_eval():
     """eval_on="host": the evaluation runs in a worker thread while an epoch trains; both results
     are those of running each alone."""
@@ -223,6 +227,7 @@ def test_host_eval_in_a_worker_thread_equals_device_eval():
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("deferred", [False, True])
 def test_resume_equals_uninterrupted(tmp_path, deferred):
     """Same parameters and metrics rows, with evaluations after each epoch or deferred into the

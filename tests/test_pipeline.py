@@ -41,9 +41,36 @@ def run(args, capsys=None):
     return rc, out
 
 
+def agent_steps_per_epoch(monkeypatch):
+    """The runs' agent step counters after each fine-tuning epoch the pipeline runs (a list that
+    fills as `finetune.make_epoch_fn`'s programs are called)."""
+    from upq_jax.training import finetune as F
+
+    real, steps = F.make_epoch_fn, []
+
+    def recording(*a, **k):
+        fn = real(*a, **k)
+
+        def wrapped(*args):
+            states, metrics = fn(*args)
+            steps.append(np.asarray(states.agent.step).tolist())
+            return states, metrics
+
+        return wrapped
+
+    monkeypatch.setattr(F, "make_epoch_fn", recording)
+    return steps
+
+
 def test_run_end_to_end_then_cached(tmp_path, monkeypatch, capsys):
     """A fresh machine: no dataset anywhere, so it is generated from the committed hopper policy.
-    Without MJX installed (the default backends are C MuJoCo: GPU calls carry no MJX wheel)."""
+    Without MJX installed (the default backends are C MuJoCo: GPU calls carry no MJX wheel).
+    Fine-tuning's first epoch runs first_epoch_multiplier times the updates of the others
+    (Off2OnRL: 10 x 1000 at the paper's settings; the test preset's 2 x 20), read off the runs'
+    agent step counters."""
+    from upq_jax import config as C
+
+    steps = agent_steps_per_epoch(monkeypatch)
     monkeypatch.delattr(mujoco, "mjx", raising=False)
     for name in ("mujoco.mjx", "upq_jax.envs.mjx_backend"):
         monkeypatch.setitem(sys.modules, name, None)  # any import of them raises ImportError
@@ -60,6 +87,10 @@ def test_run_end_to_end_then_cached(tmp_path, monkeypatch, capsys):
     assert "generated" in cap.out and list((tmp_path / "cache").rglob("hopper_medium-v2.hdf5"))
     rows = [json.loads(x) for x in (out / "finetune" / "metrics.jsonl").read_text().splitlines()]
     assert rows and rows[0]["epoch"] == 0 and "return" in rows[-1] and len(rows[-1]["return"]) == 2
+    fine = C.preset("test")[2]
+    assert (fine.first_epoch_multiplier, fine.updates_per_epoch, fine.epochs) == (2, 20, 2)
+    assert steps == [[40, 40], [60, 60]]  # two runs (betas 0.01, 0): 2 x 20 updates, then 20 more
+    assert (C.FinetuneConfig().first_epoch_multiplier, C.FinetuneConfig().updates_per_epoch) == (10, 1000)
     assert (out / "curves.png").stat().st_size > 1000
     summary = json.loads((out / "summary.json").read_text())
     assert {r["method"] for r in summary["table"]} == {"CQL", "UPQ b=0.01", "Off2OnRL"}
@@ -105,6 +136,7 @@ def interrupt_then_resume(module, args, monkeypatch, capsys, how):
     return run(args, capsys)
 
 
+@pytest.mark.slow  # each: three pretraining runs through the CLI
 @pytest.mark.parametrize("how", ["kill", "ctrl-c"])
 def test_interrupted_pretrain_resumes_to_same_parameters(tmp_path, hopper_file, monkeypatch, capsys, how):
     base = ["pretrain", "--task", "hopper-medium", "--preset", "test", "--data.dataset", str(hopper_file),
@@ -124,6 +156,7 @@ def test_interrupted_pretrain_resumes_to_same_parameters(tmp_path, hopper_file, 
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", ["kill", "ctrl-c"])
 def test_interrupted_finetune_resumes_to_same_metrics(tmp_path, hopper_file, monkeypatch, capsys, how):
     """Evaluations ride in the next epoch's collection; a run cut during epoch 3 and resumed
@@ -142,6 +175,7 @@ def test_interrupted_finetune_resumes_to_same_metrics(tmp_path, hopper_file, mon
         assert ra["return"] == rb["return"] and ra.get("critic_loss") == rb.get("critic_loss")
 
 
+@pytest.mark.slow
 def test_finetune_eval_sites_give_the_same_rows(tmp_path, hopper_file, capsys):
     """--finetune.eval-on collect, train (beside the updates) and host (a CPU worker thread
     beside training): same training metrics, same returns; switching it does not invalidate
@@ -164,6 +198,7 @@ def test_finetune_eval_sites_give_the_same_rows(tmp_path, hopper_file, capsys):
     assert rc == 0 and "[finetune] done already" in cap.out, "a finished stage must stay cached"
 
 
+@pytest.mark.slow
 def test_finetune_run_alone_equals_its_row_in_the_sweep(tmp_path, hopper_file, capsys):
     """`--finetune.betas 0.01 0` and `--finetune.betas 0` from the same pretrained ensemble:
     the beta = 0 run's metrics and evaluation returns are the same in both folders. The
@@ -191,39 +226,7 @@ def test_finetune_run_alone_equals_its_row_in_the_sweep(tmp_path, hopper_file, c
                 np.testing.assert_allclose(s[k][1], a[k][0], rtol=1e-3, err_msg=f"epoch {s['epoch']} {k}")
 
 
-def test_first_finetune_epoch_runs_first_epoch_multiplier_times_the_updates(tmp_path, hopper_file, monkeypatch):
-    """Off2OnRL's first epoch trains first_epoch_multiplier (10 at the paper's settings) times
-    longer: the runs' agent step counters after each epoch of the fine-tuning stage are
-    3 u, 4 u, 5 u for u updates per epoch and a multiplier of 3."""
-    from upq_jax import config as C
-    from upq_jax.agents import cql
-    from upq_jax.networks import AgentSpec
-    from upq_jax.training import finetune as F
-
-    assert C.FinetuneConfig().first_epoch_multiplier == 10 and C.FinetuneConfig().updates_per_epoch == 1000
-    real, steps = F.make_epoch_fn, []
-
-    def recording(*a, **k):
-        fn = real(*a, **k)
-
-        def wrapped(*args):
-            states, metrics = fn(*args)
-            steps.append(np.asarray(states.agent.step).tolist())
-            return states, metrics
-
-        return wrapped
-
-    monkeypatch.setattr(F, "make_epoch_fn", recording)
-    agents = P.init_agents(jax.random.key(0), cql.CQLConfig(AgentSpec(11, 3, (32, 32))), 2)
-    ens = P.save_ensemble(tmp_path / "ens.msgpack", agents, {"task": "hopper-medium"})
-    u = 7
-    rc, cap = run(["finetune", "--task", "hopper-medium", "--preset", "test", "--data.dataset", str(hopper_file),
-                   "--no-progress", "--ensemble", str(ens), "--out", str(tmp_path / "r"), "--finetune.epochs", "3",
-                   "--finetune.updates-per-epoch", str(u), "--finetune.first-epoch-multiplier", "3"], capsys=None)
-    assert rc == 0
-    assert steps == [[3 * u] * 2, [4 * u] * 2, [5 * u] * 2]
-
-
+@pytest.mark.slow
 def test_pretrain_eval_on_host_gives_the_rows_of_device_eval(tmp_path, hopper_file, capsys):
     """--pretrain.eval-on host (a CPU worker thread beside the next epoch) and device: the same
     rows, evaluations included; switching it or the checkpoint interval keeps the stage cached."""

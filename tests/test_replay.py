@@ -158,6 +158,7 @@ def test_sampling_frequencies_match_priorities():
     assert chi_square_pvalue(idx, full) > 1e-3
 
 
+@pytest.mark.slow  # 100,000 rewrites
 def test_no_drift_after_many_rewrites():
     m, c, b, steps = 300, 212, 8, 100_000
     s = replay.init(make(np.arange(m)), capacity=c, block_size=16)

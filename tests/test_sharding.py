@@ -5,6 +5,8 @@ import subprocess
 import sys
 import textwrap
 
+import pytest
+
 SCRIPT = textwrap.dedent('''
     import jax, numpy as np
     assert jax.device_count() == 4, jax.devices()
@@ -34,6 +36,7 @@ SCRIPT = textwrap.dedent('''
 ''')
 
 
+@pytest.mark.slow  # a subprocess compiling the sharded and the plain epoch
 def test_sharded_sweep_equals_unsharded():
     here = os.path.dirname(__file__)
     env = {**os.environ, "JAX_PLATFORMS": "cpu", "PYTHONPATH": here + os.pathsep + os.environ.get("PYTHONPATH", ""),

@@ -112,7 +112,7 @@ def np_upq(st):
             "alpha_opt": np_adam(st.alpha_opt)}
 
 
-UPQ_HP = {"beta": 0.3, "gamma": 0.9, "tau": 0.5, "actor_lr": 1.0, "critic_lr": 1.0, "alpha_lr": 1.0,
+UPQ_HP = {"beta": 0.3, "gamma": 0.9, "tau": 0.3, "actor_lr": 1.0, "critic_lr": 1.0, "alpha_lr": 1.0,
           "target_entropy": -1.5}
 
 
@@ -168,7 +168,7 @@ CQL_VARIANTS = {
     "next-obs-stochastic": dict(step=7, cfg={"next_actions_at": "next_obs", "deterministic_backup": False}),
     "lagrange": dict(step=7, cfg={"with_lagrange": True}),
 }
-CQL_HP = {"gamma": 0.9, "tau": 0.5, "actor_lr": 1.0, "critic_lr": 1.0, "alpha_lr": 1.0, "alpha_prime_lr": 1.0,
+CQL_HP = {"gamma": 0.9, "tau": 0.3, "actor_lr": 1.0, "critic_lr": 1.0, "alpha_lr": 1.0, "alpha_prime_lr": 1.0,
           "target_entropy": -2.5, "min_q_weight": 2.0, "lagrange_threshold": 0.5, "temperature": 0.7}
 
 

@@ -1,0 +1,288 @@
+"""Mutation check: each one-line bug below, applied to a copy of the package, must make the fast
+test tier (``pytest -m "not slow"``) fail.
+
+    python tests/mutants.py                 # every mutation (two at a time), after a clean run
+    python tests/mutants.py --list          # the mutations
+    python tests/mutants.py --only NAME ... # some of them
+    python tests/mutants.py --jobs 1 --no-baseline
+
+For each mutation the package is copied to a temporary folder, the line is rewritten there (the
+mutation's `old` text must occur exactly once in its file, so an edit of the package that
+removes it makes this script fail instead of silently testing nothing), and pytest runs from
+that folder with it first on PYTHONPATH: first the mutation's killer files with ``-x``, then, if
+they pass, the rest of the fast tier. The mutation is killed when pytest fails. Before the
+mutations, the killer files run once on the unmodified copy (they must pass; this also fills the
+persistent compilation cache, ``UPQ_JAX_CACHE_DIR``, that every run shares). Exit status 0 only
+when every mutation is killed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import os
+import re
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+TESTS = ROOT / "tests"
+PACKAGE = ROOT / "upq_jax"
+
+
+@dataclasses.dataclass(frozen=True)
+class Mutant:
+    name: str
+    kind: str  # sign, state, axis, constant, swap, drop
+    path: str  # inside upq_jax/
+    old: str
+    new: str
+    killers: tuple[str, ...]  # test files (or file::test ids) expected to fail, run first
+
+
+M = Mutant
+UPD, ENS, EVAL, REP, DENS = ("test_updates_numpy.py",), ("test_ensemble.py",), ("test_evaluate.py",), \
+    ("test_replay.py",), ("test_density.py",)
+PRIO = ("test_finetune.py::test_train_step_writes_density_priorities_of_the_net_before_its_update",)
+MUTANTS = [
+    # ---- agents/ensemble.py (Eq. 1-3)
+    M("eval-mean-of-tanh", "swap", "agents/ensemble.py", "return jnp.tanh(jnp.mean(mu, axis=0))",
+      "return jnp.mean(jnp.tanh(mu), axis=0)", EVAL),
+    M("mixture-var-without-spread", "drop", "agents/ensemble.py",
+      "var_e = jnp.mean(jnp.exp(2.0 * log_std), axis=0) + jnp.mean((mu - mu_e) ** 2, axis=0)",
+      "var_e = jnp.mean(jnp.exp(2.0 * log_std), axis=0)", ENS + UPD),
+    M("mixture-var-of-std", "constant", "agents/ensemble.py", "var_e = jnp.mean(jnp.exp(2.0 * log_std), axis=0)",
+      "var_e = jnp.mean(jnp.exp(log_std), axis=0)", ENS + UPD),
+    M("uncertainty-mean-over-all-axes", "axis", "agents/ensemble.py", "mean = jnp.mean(q, axis=0, keepdims=True)",
+      "mean = jnp.mean(q, keepdims=True)", ("test_upq.py",) + UPD),
+    M("member-q-max-of-twins", "sign", "agents/ensemble.py", "return jnp.min(twin_q, axis=1)",
+      "return jnp.max(twin_q, axis=1)", ENS + UPD),
+    # ---- agents/upq.py (Eq. 4-6)
+    M("upq-next-actions-at-s", "state", "agents/upq.py",
+      "sample_ensemble_action(spec.actor_apply, state.actor, batch.next_obs, k_next)",
+      "sample_ensemble_action(spec.actor_apply, state.actor, batch.obs, k_next)", UPD),
+    M("upq-beta-sign", "sign", "agents/upq.py", "* next_log_prob - hparams.beta * u_next",
+      "* next_log_prob + hparams.beta * u_next", UPD + ("test_upq.py",)),
+    M("upq-target-without-alpha", "drop", "agents/upq.py", "v_next - jnp.exp(state.log_alpha) * next_log_prob",
+      "v_next - next_log_prob", UPD),
+    M("upq-done-from-truncated", "swap", "agents/upq.py", "not_done = 1.0 - batch.terminated.astype(jnp.float32)",
+      "not_done = 1.0 - batch.truncated.astype(jnp.float32)", UPD),
+    M("upq-target-from-online-critic", "state", "agents/upq.py",
+      "apply_members(spec.critic_apply, state.target_critic, batch.next_obs, next_action)",
+      "apply_members(spec.critic_apply, state.critic, batch.next_obs, next_action)", UPD),
+    M("upq-target-modes-swapped", "swap", "agents/upq.py",
+      'v_next = q_next if state.config.target == "member" else ensemble_q(q_next)[None]',
+      'v_next = ensemble_q(q_next)[None] if state.config.target == "member" else q_next', UPD),
+    M("upq-critic-loss-mean-not-sum", "drop", "agents/upq.py", "return jnp.sum(per_head), (q, jnp.mean(per_head))",
+      "return jnp.mean(per_head), (q, jnp.mean(per_head))", UPD),
+    M("upq-target-without-gamma", "drop", "agents/upq.py", "y = batch.reward + hparams.gamma * not_done * v_next",
+      "y = batch.reward + not_done * v_next", UPD),
+    M("upq-actor-against-target-critic", "state", "agents/upq.py",
+      "apply_members(spec.critic_apply, state.critic, batch.obs, a)",
+      "apply_members(spec.critic_apply, state.target_critic, batch.obs, a)", UPD),
+    # ---- agents/cql.py
+    M("cql-importance-weights-swapped", "swap", "agents/cql.py",
+      "q_next - next_log_probs[None], q_curr - curr_log_probs[None]",
+      "q_next - curr_log_probs[None], q_curr - next_log_probs[None]", UPD),
+    M("cql-uniform-density-sign", "sign", "agents/cql.py", "q_random - action_dim * jnp.log(0.5)",
+      "q_random + action_dim * jnp.log(0.5)", UPD + ("test_cql.py",)),
+    M("cql-next-actions-at-swapped", "swap", "agents/cql.py",
+      'next_eval_obs = batch.next_obs if cfg.next_actions_at == "next_obs" else batch.obs',
+      'next_eval_obs = batch.obs if cfg.next_actions_at == "next_obs" else batch.next_obs', UPD),
+    M("cql-bc-phase-inverted", "sign", "agents/cql.py", "in_bc = state.step < cfg.bc_steps",
+      "in_bc = state.step >= cfg.bc_steps", UPD),
+    M("cql-backup-flag-inverted", "sign", "agents/cql.py", "if not cfg.deterministic_backup:",
+      "if cfg.deterministic_backup:", UPD),
+    M("cql-target-from-online-critic", "state", "agents/cql.py",
+      "jnp.min(spec.critic_apply(state.target_critic, batch.next_obs, a_next), axis=0)",
+      "jnp.min(spec.critic_apply(state.critic, batch.next_obs, a_next), axis=0)", UPD),
+    M("cql-logsumexp-without-temperature", "drop", "agents/cql.py",
+      "lse = temperature * jax.nn.logsumexp(cat / temperature, axis=1)", "lse = jax.nn.logsumexp(cat, axis=1)",
+      UPD),
+    M("cql-logsumexp-over-batch", "axis", "agents/cql.py",
+      "lse = temperature * jax.nn.logsumexp(cat / temperature, axis=1)",
+      "lse = temperature * jax.nn.logsumexp(cat / temperature, axis=-1)", UPD),
+    M("cql-lagrange-sign", "sign", "agents/cql.py", "lambda lap: -0.5 * jnp.sum(", "lambda lap: 0.5 * jnp.sum(", UPD),
+    M("cql-next-actions-from-pi-at-s", "state", "agents/cql.py",
+      "nrep_a, nrep_logp = tanh_gaussian_sample(k_nrep, mu_n, std_n, (k,))",
+      "nrep_a, nrep_logp = tanh_gaussian_sample(k_nrep, mu, std, (k,))", UPD),
+    M("cql-without-min-q-weight", "drop", "agents/cql.py", "penalty = hparams.min_q_weight * gap  # [2]",
+      "penalty = gap  # [2]", UPD),
+    # ---- shared primitives the updates use
+    M("soft-update-swapped", "swap", "optim.py", "lambda t, o: t + tau * (o - t)", "lambda t, o: o + tau * (t - o)",
+      UPD),
+    M("temperature-loss-sign", "sign", "optim.py", "jax.grad(lambda la: -jnp.mean(la *",
+      "jax.grad(lambda la: jnp.mean(la *", UPD),
+    M("tanh-log-det-sign", "sign", "distributions.py", "return gaussian_log_prob(u, mu, std) - tanh_log_det(u)",
+      "return gaussian_log_prob(u, mu, std) + tanh_log_det(u)", ENS + UPD),
+    # ---- replay/density.py
+    M("priority-temperature-inverted", "constant", "replay/density.py", "inv_t = 1.0 / hparams.temperature",
+      "inv_t = hparams.temperature", DENS + PRIO),
+    M("priority-normalised-by-the-batch", "state", "replay/density.py", "p = w / (jnp.mean(w_off) + hparams.eps)",
+      "p = w / (jnp.mean(w) + hparams.eps)", DENS + PRIO),
+    M("priority-upper-clip", "constant", "replay/density.py", "PRIORITY_MAX = 1e3", "PRIORITY_MAX = 1e4", DENS + PRIO),
+    M("priority-lower-clip", "constant", "replay/density.py", "PRIORITY_MIN = 1e-3", "PRIORITY_MIN = 1e-4",
+      DENS + PRIO),
+    M("density-loss-sides-swapped", "swap", "replay/density.py", "return js_loss(w_off, w_on, hparams.eps)",
+      "return js_loss(w_on, w_off, hparams.eps)", DENS),
+    # ---- replay/buffer.py
+    M("replay-first-repeat-wins", "sign", "replay/buffer.py", "(order[:, None] < order[None, :])",
+      "(order[:, None] > order[None, :])", REP),
+    M("replay-initial-priority-fraction-swapped", "swap", "replay/buffer.py",
+      "m * f / ((1.0 - f) * steps_per_epoch)", "m * (1.0 - f) / (f * steps_per_epoch)", REP),
+    M("replay-online-index-without-offset", "drop", "replay/buffer.py",
+      "return jax.tree.map(lambda x: x[slots], state.online), state.n_offline + slots",
+      "return jax.tree.map(lambda x: x[slots], state.online), slots", REP),
+    M("replay-count-off-by-one", "constant", "replay/buffer.py", "count=jnp.minimum(state.count + k, c)",
+      "count=jnp.minimum(state.count + k, c - 1)", REP),
+    M("replay-gather-boundary", "sign", "replay/buffer.py", "mask = (indices < m).reshape(",
+      "mask = (indices <= m).reshape(", REP),
+    # ---- training/finetune.py (the fine-tuning loop)
+    M("priorities-from-the-updated-net", "state", "training/finetune.py",
+      "prio = density.priorities(dens, batch.obs",
+      "prio = density.priorities(density.update(dens, off, on, hp.density)[0], batch.obs", PRIO),
+    M("priorities-normalised-by-online-batch", "swap", "training/finetune.py",
+      "batch.obs, batch.action, off.obs, off.action, hp.density)", "batch.obs, batch.action, on.obs, on.action, "
+      "hp.density)", PRIO),
+    M("priorities-written-to-other-indices", "swap", "training/finetune.py",
+      "rep = replay.set_priorities(rep, idx, prio)", "rep = replay.set_priorities(rep, idx[::-1], prio)", PRIO),
+    M("collection-plays-the-mean-action", "drop", "training/finetune.py",
+      "action, _ = tanh_gaussian_sample(k, mu_e, std_e)", "action = jnp.tanh(mu_e)",
+      ("test_finetune.py::test_collection_plays_the_stochastic_ensemble_policy",)),
+    M("train-ignores-n-chunks", "constant", "training/finetune.py",
+      "jax.lax.fori_loop(0, n_chunks, chunk, (inner, zeros))", "jax.lax.fori_loop(0, 1, chunk, (inner, zeros))",
+      ("test_finetune.py::test_sweep_equals_separate_runs",)),
+    M("first-epoch-multiplier-dropped", "drop", "pipeline/stages.py",
+      "n_chunks = cfg.first_epoch_multiplier if e == 0 else 1", "n_chunks = 1",
+      ("test_pipeline.py::test_run_end_to_end_then_cached",)),
+    # ---- training/evaluate.py and pretraining's evaluation
+    M("eval-plays-on-after-termination", "drop", "training/evaluate.py",
+      "return state, ret, length, alive & ~(tr.terminated | tr.truncated)",
+      "return state, ret, length, alive & ~tr.truncated", EVAL),
+    M("pretrain-eval-agents-transposed", "axis", "training/pretrain.py",
+      "(actor, obs[: n * e].reshape(n, e, -1))", "(actor, obs[: n * e].reshape(e, n, -1).swapaxes(0, 1))", EVAL),
+    M("pretrain-eval-rows-swapped", "swap", "training/pretrain.py",
+      "return ret[: n * e].reshape(n, e), ret[n * e :]", "return ret[e:].reshape(n, e), ret[:e]", EVAL),
+]
+
+
+def copy_package(dest: Path) -> None:
+    shutil.copytree(PACKAGE, dest / "upq_jax", ignore=shutil.ignore_patterns("__pycache__"))
+
+
+def apply(m: Mutant, dest: Path) -> None:
+    path = dest / "upq_jax" / m.path
+    path.write_text(path.read_text().replace(m.old, m.new, 1))
+
+
+def imports_the_copy(cwd: Path) -> bool:
+    """Whether a Python started as the pytest runs are imports upq_jax from the copy in `cwd`."""
+    env = {**os.environ, "PYTHONPATH": str(cwd) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    out = subprocess.run([sys.executable, "-c", "import upq_jax.agents.upq as m; print(m.__file__)"], cwd=cwd,
+                         env=env, capture_output=True, text=True).stdout.strip()
+    return Path(out).resolve().is_relative_to(cwd.resolve())
+
+
+def fast_tier_files() -> list[str]:
+    return sorted(p.name for p in TESTS.glob("test_*.py"))
+
+
+def pytest(files, cwd: Path, timeout: int) -> tuple[int, str, float]:
+    """pytest -x on the fast tier of `files` with the package copy in `cwd` first on the path."""
+    env = {**os.environ, "PYTHONPATH": str(cwd) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-m", "not slow", "-n", "0", "-p", "no:cacheprovider",
+           "-o", "addopts=", "-rfE", *[str(TESTS / f) for f in files]]
+    t0 = time.perf_counter()
+    try:
+        proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
+        return proc.returncode, proc.stdout + proc.stderr, time.perf_counter() - t0
+    except subprocess.TimeoutExpired:
+        return -1, f"timed out after {timeout} s", time.perf_counter() - t0
+
+
+def first_failure(out: str) -> str:
+    hit = re.search(r"^(FAILED|ERROR) \S*?(tests/\S+)", out, re.M)
+    return hit.group(2) if hit else out.strip().splitlines()[-1] if out.strip() else "(no output)"
+
+
+def run_mutant(m: Mutant, timeout: int) -> dict:
+    with tempfile.TemporaryDirectory(prefix=f"mutant-{m.name}-") as tmp:
+        dest = Path(tmp)
+        copy_package(dest)
+        apply(m, dest)
+        rc, out, wall = pytest(m.killers, dest, timeout)
+        stage = "killers"
+        if rc == 0:  # the killers missed it: the rest of the fast tier
+            rest = [f for f in fast_tier_files() if f not in m.killers]  # a killer test's file runs whole
+            rc, out, more = pytest(rest, dest, timeout)
+            wall, stage = wall + more, "rest of the fast tier"
+    killed = rc != 0 and rc != -1
+    return {"name": m.name, "killed": killed, "rc": rc, "by": first_failure(out) if killed else None,
+            "stage": stage, "wall_s": wall, "tail": "" if killed else out[-3000:]}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--list", action="store_true", help="list the mutations and exit")
+    ap.add_argument("--only", nargs="+", metavar="NAME", help="run these mutations only")
+    ap.add_argument("--jobs", type=int, default=2, help="mutations run at once (default 2)")
+    ap.add_argument("--no-baseline", action="store_true", help="skip the clean run of the killer files")
+    ap.add_argument("--timeout", type=int, default=1200, help="seconds per pytest run")
+    args = ap.parse_args(argv)
+    names = [m.name for m in MUTANTS]
+    assert len(set(names)) == len(names), "mutation names must be unique"
+    if args.list:
+        for m in MUTANTS:
+            print(f"{m.name:45s} {m.kind:8s} upq_jax/{m.path}: {m.old!r} -> {m.new!r}")
+        return 0
+    chosen = MUTANTS if not args.only else [m for m in MUTANTS if m.name in args.only]
+    unknown = set(args.only or ()) - set(names)
+    if unknown:
+        print(f"unknown mutations: {sorted(unknown)}", file=sys.stderr)
+        return 2
+    problems = [f"killer tests/{f} does not exist" for m in chosen for f in m.killers
+                if not (TESTS / f.split("::")[0]).is_file()]
+    for m in chosen:  # every mutated line must still be in the package
+        n = (PACKAGE / m.path).read_text().count(m.old)
+        if n != 1:
+            problems.append(f"{m.name}: {m.old!r} occurs {n} times in upq_jax/{m.path} (need exactly once)")
+    if problems:
+        print("\n".join(problems), file=sys.stderr)
+        return 2
+    with tempfile.TemporaryDirectory(prefix="mutant-path-") as tmp:
+        copy_package(Path(tmp))
+        if not imports_the_copy(Path(tmp)):
+            print("a pytest run would not import the package copy (check PYTHONPATH and the install)", file=sys.stderr)
+            return 2
+    t0 = time.perf_counter()
+    if not args.no_baseline:
+        killers = sorted({f for m in chosen for f in m.killers})  # (a file and one of its tests: pytest runs it once)
+        with tempfile.TemporaryDirectory(prefix="mutant-clean-") as tmp:
+            copy_package(Path(tmp))
+            rc, out, wall = pytest(killers, Path(tmp), args.timeout)
+        print(f"clean run of {len(killers)} killer files: rc {rc} in {wall:.0f} s", flush=True)
+        if rc != 0:
+            print(out[-4000:], file=sys.stderr)
+            print("the killer files fail without any mutation; fix them first", file=sys.stderr)
+            return 2
+    results = []
+    with ThreadPoolExecutor(max(1, args.jobs)) as pool:
+        for r in pool.map(lambda m: run_mutant(m, args.timeout), chosen):
+            results.append(r)
+            verdict = f"killed by {r['by']}" if r["killed"] else f"SURVIVED (rc {r['rc']})"
+            note = "" if r["stage"] == "killers" or not r["killed"] else " (not by its killer files)"
+            print(f"{r['name']:45s} {verdict}{note} [{r['wall_s']:.0f} s]", flush=True)
+    survived = [r for r in results if not r["killed"]]
+    for r in survived:
+        print(f"\n--- {r['name']} survived; pytest's last output:\n{r['tail']}", file=sys.stderr)
+    print(f"{len(results) - len(survived)} of {len(results)} mutations killed in {time.perf_counter() - t0:.0f} s")
+    return 1 if survived else 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
