@@ -22,7 +22,7 @@ from pathlib import Path
 
 import jax
 
-from upq_jax.checkpoint import write_json
+from upq_jax.checkpoint import write_atomic, write_json
 from upq_jax.data import d4rl_filename, default_paths, describe
 from upq_jax.data.generate import build_dataset, cache_mismatch
 from upq_jax.data.policies import PolicyNotFoundError
@@ -51,11 +51,28 @@ def row(task: str, seed: int = 0) -> dict:
             "policy_sha256": d["metadata"].get("policy_sha256")}
 
 
+def markdown(rows: list[dict]) -> str:
+    """The rows as docs/datasets.md's table."""
+    lines = ["| dataset | transitions | episodes | return mean ± std | normalised | D4RL v2 return mean | ratio |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        if r["transitions"] is None:
+            lines.append(f"| {r['task']} | not generated: no behaviour record yet | | | | "
+                         f"{r['d4rl_return_mean'] or '-'} | |")
+            continue
+        d4rl = "-" if r["d4rl_return_mean"] is None else f"{r['d4rl_return_mean']:.1f}"
+        ratio = "-" if r["ratio_to_d4rl"] is None else f"{r['ratio_to_d4rl']:.2f}"
+        lines.append(f"| {r['task']} | {r['transitions']:,} | {r['episodes']:,} | {r['return_mean']:.1f} ± "
+                     f"{r['return_std']:.1f} | {r['score_mean']:.1f} | {d4rl} | {ratio} |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--tasks", nargs="+", default=ALL, help="datasets to build (default: all 15)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("experiments/results/datasets.json"))
+    p.add_argument("--markdown", type=Path, default=None, help="also write the table of docs/datasets.md here")
     args = p.parse_args(argv)
     for t in args.tasks:
         if parse_task(t)[1] is None:
@@ -72,6 +89,8 @@ def main(argv=None) -> int:
               f"  ({r['seconds']:.0f} s)", flush=True)
     write_json(args.out, rows)
     print(f"wrote {args.out}")
+    if args.markdown:
+        write_atomic(args.markdown, markdown(rows))
     return 0
 
 
