@@ -162,7 +162,7 @@ class FinetuneConfig:
     """evaluate after every k epochs and the last (played during the next epoch's collection)"""
     eval_episodes: int = 5
     """episodes per evaluation after each epoch (deterministic ensemble policy; Off2OnRL's 5000
-    evaluation steps a epoch are about 5 episodes)"""
+    evaluation steps an epoch are about 5 episodes)"""
     final_eval_episodes: int = 10
     """episodes of the final policy's evaluation"""
     eval_on: Literal["auto", "collect", "train", "host"] = "auto"
