@@ -1,19 +1,19 @@
 """Mutation check: each one-line bug below, applied to a copy of the package, must make the fast
 test tier (``pytest -m "not slow"``) fail.
 
-    python tests/mutants.py                 # every mutation (two at a time), after a clean run
+    python tests/mutants.py                 # every mutation, two at a time
     python tests/mutants.py --list          # the mutations
     python tests/mutants.py --only NAME ... # some of them
-    python tests/mutants.py --jobs 1 --no-baseline
+    python tests/mutants.py --jobs 1
 
 For each mutation the package is copied to a temporary folder, the line is rewritten there (the
 mutation's `old` text must occur exactly once in its file, so an edit of the package that
 removes it makes this script fail instead of silently testing nothing), and pytest runs from
-that folder with it first on PYTHONPATH: first the mutation's killer files with ``-x``, then, if
-they pass, the rest of the fast tier. The mutation is killed when pytest fails. Before the
-mutations, the killer files run once on the unmodified copy (they must pass; this also fills the
-persistent compilation cache, ``UPQ_JAX_CACHE_DIR``, that every run shares). Exit status 0 only
-when every mutation is killed.
+that folder with it first on PYTHONPATH: first the mutation's killer tests with ``-x``, then, if
+they pass, the whole fast tier. The mutation is killed when pytest fails. At the end the tests
+that killed run once on an unmodified copy and must pass (a test that fails anyway kills
+nothing). Every run shares the persistent compilation cache (``UPQ_JAX_CACHE_DIR``). Exit
+status 0 only when every mutation is killed by a test that passes without it.
 """
 
 from __future__ import annotations
@@ -46,102 +46,111 @@ class Mutant:
 
 
 M = Mutant
-UPD, ENS, EVAL, REP, DENS = ("test_updates_numpy.py",), ("test_ensemble.py",), ("test_evaluate.py",), \
-    ("test_replay.py",), ("test_density.py",)
+UPQ = ("test_updates_numpy.py::test_upq_update_matches_numpy",)
+SAC = ("test_updates_numpy.py::test_single_member_update_is_plain_sac",)
+CQL = ("test_updates_numpy.py::test_cql_update_matches_numpy",)
+MIX = ("test_ensemble.py::test_mixture_moments_match_numpy",)
+EVAL = ("test_evaluate.py",)
+DENS = ("test_density.py::test_loss_and_priorities_match_numpy",)
 PRIO = ("test_finetune.py::test_train_step_writes_density_priorities_of_the_net_before_its_update",)
+GATHER = ("test_replay.py::test_gather_and_modes_return_the_indexed_transitions",)
 MUTANTS = [
     # ---- agents/ensemble.py (Eq. 1-3)
     M("eval-mean-of-tanh", "swap", "agents/ensemble.py", "return jnp.tanh(jnp.mean(mu, axis=0))",
       "return jnp.mean(jnp.tanh(mu), axis=0)", EVAL),
     M("mixture-var-without-spread", "drop", "agents/ensemble.py",
       "var_e = jnp.mean(jnp.exp(2.0 * log_std), axis=0) + jnp.mean((mu - mu_e) ** 2, axis=0)",
-      "var_e = jnp.mean(jnp.exp(2.0 * log_std), axis=0)", ENS + UPD),
+      "var_e = jnp.mean(jnp.exp(2.0 * log_std), axis=0)", MIX),
     M("mixture-var-of-std", "constant", "agents/ensemble.py", "var_e = jnp.mean(jnp.exp(2.0 * log_std), axis=0)",
-      "var_e = jnp.mean(jnp.exp(log_std), axis=0)", ENS + UPD),
+      "var_e = jnp.mean(jnp.exp(log_std), axis=0)", MIX),
     M("uncertainty-mean-over-all-axes", "axis", "agents/ensemble.py", "mean = jnp.mean(q, axis=0, keepdims=True)",
-      "mean = jnp.mean(q, keepdims=True)", ("test_upq.py",) + UPD),
+      "mean = jnp.mean(q, keepdims=True)", UPQ),
     M("member-q-max-of-twins", "sign", "agents/ensemble.py", "return jnp.min(twin_q, axis=1)",
-      "return jnp.max(twin_q, axis=1)", ENS + UPD),
+      "return jnp.max(twin_q, axis=1)", UPQ),
     # ---- agents/upq.py (Eq. 4-6)
     M("upq-next-actions-at-s", "state", "agents/upq.py",
       "sample_ensemble_action(spec.actor_apply, state.actor, batch.next_obs, k_next)",
-      "sample_ensemble_action(spec.actor_apply, state.actor, batch.obs, k_next)", UPD),
+      "sample_ensemble_action(spec.actor_apply, state.actor, batch.obs, k_next)", UPQ),
     M("upq-beta-sign", "sign", "agents/upq.py", "* next_log_prob - hparams.beta * u_next",
-      "* next_log_prob + hparams.beta * u_next", UPD + ("test_upq.py",)),
+      "* next_log_prob + hparams.beta * u_next", UPQ),
     M("upq-target-without-alpha", "drop", "agents/upq.py", "v_next - jnp.exp(state.log_alpha) * next_log_prob",
-      "v_next - next_log_prob", UPD),
+      "v_next - next_log_prob", UPQ),
     M("upq-done-from-truncated", "swap", "agents/upq.py", "not_done = 1.0 - batch.terminated.astype(jnp.float32)",
-      "not_done = 1.0 - batch.truncated.astype(jnp.float32)", UPD),
+      "not_done = 1.0 - batch.truncated.astype(jnp.float32)", UPQ),
     M("upq-target-from-online-critic", "state", "agents/upq.py",
       "apply_members(spec.critic_apply, state.target_critic, batch.next_obs, next_action)",
-      "apply_members(spec.critic_apply, state.critic, batch.next_obs, next_action)", UPD),
+      "apply_members(spec.critic_apply, state.critic, batch.next_obs, next_action)", UPQ),
     M("upq-target-modes-swapped", "swap", "agents/upq.py",
       'v_next = q_next if state.config.target == "member" else ensemble_q(q_next)[None]',
-      'v_next = ensemble_q(q_next)[None] if state.config.target == "member" else q_next', UPD),
+      'v_next = ensemble_q(q_next)[None] if state.config.target == "member" else q_next', UPQ),
     M("upq-critic-loss-mean-not-sum", "drop", "agents/upq.py", "return jnp.sum(per_head), (q, jnp.mean(per_head))",
-      "return jnp.mean(per_head), (q, jnp.mean(per_head))", UPD),
+      "return jnp.mean(per_head), (q, jnp.mean(per_head))", UPQ),
     M("upq-target-without-gamma", "drop", "agents/upq.py", "y = batch.reward + hparams.gamma * not_done * v_next",
-      "y = batch.reward + not_done * v_next", UPD),
+      "y = batch.reward + not_done * v_next", UPQ),
     M("upq-actor-against-target-critic", "state", "agents/upq.py",
       "apply_members(spec.critic_apply, state.critic, batch.obs, a)",
-      "apply_members(spec.critic_apply, state.target_critic, batch.obs, a)", UPD),
+      "apply_members(spec.critic_apply, state.target_critic, batch.obs, a)", UPQ),
     # ---- agents/cql.py
     M("cql-importance-weights-swapped", "swap", "agents/cql.py",
       "q_next - next_log_probs[None], q_curr - curr_log_probs[None]",
-      "q_next - curr_log_probs[None], q_curr - next_log_probs[None]", UPD),
+      "q_next - curr_log_probs[None], q_curr - next_log_probs[None]", CQL),
     M("cql-uniform-density-sign", "sign", "agents/cql.py", "q_random - action_dim * jnp.log(0.5)",
-      "q_random + action_dim * jnp.log(0.5)", UPD + ("test_cql.py",)),
+      "q_random + action_dim * jnp.log(0.5)", CQL),
     M("cql-next-actions-at-swapped", "swap", "agents/cql.py",
       'next_eval_obs = batch.next_obs if cfg.next_actions_at == "next_obs" else batch.obs',
-      'next_eval_obs = batch.obs if cfg.next_actions_at == "next_obs" else batch.next_obs', UPD),
+      'next_eval_obs = batch.obs if cfg.next_actions_at == "next_obs" else batch.next_obs', CQL),
     M("cql-bc-phase-inverted", "sign", "agents/cql.py", "in_bc = state.step < cfg.bc_steps",
-      "in_bc = state.step >= cfg.bc_steps", UPD),
+      "in_bc = state.step >= cfg.bc_steps", CQL),
     M("cql-backup-flag-inverted", "sign", "agents/cql.py", "if not cfg.deterministic_backup:",
-      "if cfg.deterministic_backup:", UPD),
+      "if cfg.deterministic_backup:", CQL),
     M("cql-target-from-online-critic", "state", "agents/cql.py",
       "jnp.min(spec.critic_apply(state.target_critic, batch.next_obs, a_next), axis=0)",
-      "jnp.min(spec.critic_apply(state.critic, batch.next_obs, a_next), axis=0)", UPD),
+      "jnp.min(spec.critic_apply(state.critic, batch.next_obs, a_next), axis=0)", CQL),
     M("cql-logsumexp-without-temperature", "drop", "agents/cql.py",
       "lse = temperature * jax.nn.logsumexp(cat / temperature, axis=1)", "lse = jax.nn.logsumexp(cat, axis=1)",
-      UPD),
+      CQL),
     M("cql-logsumexp-over-batch", "axis", "agents/cql.py",
       "lse = temperature * jax.nn.logsumexp(cat / temperature, axis=1)",
-      "lse = temperature * jax.nn.logsumexp(cat / temperature, axis=-1)", UPD),
-    M("cql-lagrange-sign", "sign", "agents/cql.py", "lambda lap: -0.5 * jnp.sum(", "lambda lap: 0.5 * jnp.sum(", UPD),
+      "lse = temperature * jax.nn.logsumexp(cat / temperature, axis=-1)", CQL),
+    M("cql-lagrange-sign", "sign", "agents/cql.py", "lambda lap: -0.5 * jnp.sum(", "lambda lap: 0.5 * jnp.sum(",
+      ("test_updates_numpy.py::test_lagrange_multiplier_rises_above_the_threshold_and_falls_below",)),
     M("cql-next-actions-from-pi-at-s", "state", "agents/cql.py",
       "nrep_a, nrep_logp = tanh_gaussian_sample(k_nrep, mu_n, std_n, (k,))",
-      "nrep_a, nrep_logp = tanh_gaussian_sample(k_nrep, mu, std, (k,))", UPD),
+      "nrep_a, nrep_logp = tanh_gaussian_sample(k_nrep, mu, std, (k,))", CQL),
     M("cql-without-min-q-weight", "drop", "agents/cql.py", "penalty = hparams.min_q_weight * gap  # [2]",
-      "penalty = gap  # [2]", UPD),
+      "penalty = gap  # [2]", CQL),
     # ---- shared primitives the updates use
     M("soft-update-swapped", "swap", "optim.py", "lambda t, o: t + tau * (o - t)", "lambda t, o: o + tau * (t - o)",
-      UPD),
+      UPQ),
     M("temperature-loss-sign", "sign", "optim.py", "jax.grad(lambda la: -jnp.mean(la *",
-      "jax.grad(lambda la: jnp.mean(la *", UPD),
+      "jax.grad(lambda la: jnp.mean(la *", UPQ),
     M("tanh-log-det-sign", "sign", "distributions.py", "return gaussian_log_prob(u, mu, std) - tanh_log_det(u)",
-      "return gaussian_log_prob(u, mu, std) + tanh_log_det(u)", ENS + UPD),
+      "return gaussian_log_prob(u, mu, std) + tanh_log_det(u)",
+      ("test_ensemble.py::test_tanh_gaussian_log_prob_is_change_of_variables",)),
     # ---- replay/density.py
     M("priority-temperature-inverted", "constant", "replay/density.py", "inv_t = 1.0 / hparams.temperature",
-      "inv_t = hparams.temperature", DENS + PRIO),
+      "inv_t = hparams.temperature", DENS),
     M("priority-normalised-by-the-batch", "state", "replay/density.py", "p = w / (jnp.mean(w_off) + hparams.eps)",
-      "p = w / (jnp.mean(w) + hparams.eps)", DENS + PRIO),
-    M("priority-upper-clip", "constant", "replay/density.py", "PRIORITY_MAX = 1e3", "PRIORITY_MAX = 1e4", DENS + PRIO),
-    M("priority-lower-clip", "constant", "replay/density.py", "PRIORITY_MIN = 1e-3", "PRIORITY_MIN = 1e-4",
-      DENS + PRIO),
+      "p = w / (jnp.mean(w) + hparams.eps)", DENS),
+    M("priority-upper-clip", "constant", "replay/density.py", "PRIORITY_MAX = 1e3", "PRIORITY_MAX = 1e4", DENS),
+    M("priority-lower-clip", "constant", "replay/density.py", "PRIORITY_MIN = 1e-3", "PRIORITY_MIN = 1e-4", DENS),
     M("density-loss-sides-swapped", "swap", "replay/density.py", "return js_loss(w_off, w_on, hparams.eps)",
       "return js_loss(w_on, w_off, hparams.eps)", DENS),
     # ---- replay/buffer.py
     M("replay-first-repeat-wins", "sign", "replay/buffer.py", "(order[:, None] < order[None, :])",
-      "(order[:, None] > order[None, :])", REP),
+      "(order[:, None] > order[None, :])",
+      ("test_replay.py::test_running_max_grows_with_rewrites",)),
     M("replay-initial-priority-fraction-swapped", "swap", "replay/buffer.py",
-      "m * f / ((1.0 - f) * steps_per_epoch)", "m * (1.0 - f) / (f * steps_per_epoch)", REP),
+      "m * f / ((1.0 - f) * steps_per_epoch)", "m * (1.0 - f) / (f * steps_per_epoch)",
+      ("test_replay.py::test_initial_priority_gives_online_fraction_after_one_epoch",)),
     M("replay-online-index-without-offset", "drop", "replay/buffer.py",
       "return jax.tree.map(lambda x: x[slots], state.online), state.n_offline + slots",
-      "return jax.tree.map(lambda x: x[slots], state.online), slots", REP),
+      "return jax.tree.map(lambda x: x[slots], state.online), slots", GATHER),
     M("replay-count-off-by-one", "constant", "replay/buffer.py", "count=jnp.minimum(state.count + k, c)",
-      "count=jnp.minimum(state.count + k, c - 1)", REP),
+      "count=jnp.minimum(state.count + k, c - 1)",
+      ("test_replay.py::test_ring_wraparound_and_capacity",)),
     M("replay-gather-boundary", "sign", "replay/buffer.py", "mask = (indices < m).reshape(",
-      "mask = (indices <= m).reshape(", REP),
+      "mask = (indices <= m).reshape(", GATHER),
     # ---- training/finetune.py (the fine-tuning loop)
     M("priorities-from-the-updated-net", "state", "training/finetune.py",
       "prio = density.priorities(dens, batch.obs",
@@ -153,13 +162,14 @@ MUTANTS = [
       "rep = replay.set_priorities(rep, idx, prio)", "rep = replay.set_priorities(rep, idx[::-1], prio)", PRIO),
     M("collection-plays-the-mean-action", "drop", "training/finetune.py",
       "action, _ = tanh_gaussian_sample(k, mu_e, std_e)", "action = jnp.tanh(mu_e)",
-      ("test_finetune.py::test_collection_plays_the_stochastic_ensemble_policy",)),
+      ("test_finetune.py::test_sweep_equals_separate_runs",)),
     M("train-ignores-n-chunks", "constant", "training/finetune.py",
       "jax.lax.fori_loop(0, n_chunks, chunk, (inner, zeros))", "jax.lax.fori_loop(0, 1, chunk, (inner, zeros))",
       ("test_finetune.py::test_sweep_equals_separate_runs",)),
     M("first-epoch-multiplier-dropped", "drop", "pipeline/stages.py",
       "n_chunks = cfg.first_epoch_multiplier if e == 0 else 1", "n_chunks = 1",
-      ("test_pipeline.py::test_run_end_to_end_then_cached",)),
+      ("test_pipeline.py::test_finetune_stage_runs_the_first_epoch_first_epoch_multiplier_times",
+       "test_pipeline.py::test_run_end_to_end_then_cached")),
     # ---- training/evaluate.py and pretraining's evaluation
     M("eval-plays-on-after-termination", "drop", "training/evaluate.py",
       "return state, ret, length, alive & ~(tr.terminated | tr.truncated)",
@@ -192,11 +202,11 @@ def fast_tier_files() -> list[str]:
     return sorted(p.name for p in TESTS.glob("test_*.py"))
 
 
-def pytest(files, cwd: Path, timeout: int) -> tuple[int, str, float]:
-    """pytest -x on the fast tier of `files` with the package copy in `cwd` first on the path."""
+def pytest(files, cwd: Path, timeout: int, stop_first: bool = True) -> tuple[int, str, float]:
+    """pytest (-x) on the fast tier of `files` with the package copy in `cwd` first on the path."""
     env = {**os.environ, "PYTHONPATH": str(cwd) + os.pathsep + os.environ.get("PYTHONPATH", "")}
-    cmd = [sys.executable, "-m", "pytest", "-x", "-q", "-m", "not slow", "-n", "0", "-p", "no:cacheprovider",
-           "-o", "addopts=", "-rfE", *[str(TESTS / f) for f in files]]
+    cmd = [sys.executable, "-m", "pytest", *(["-x"] if stop_first else []), "-q", "-m", "not slow", "-n", "0",
+           "-p", "no:cacheprovider", "-o", "addopts=", "-rfE", *[str(TESTS / f) for f in files]]
     t0 = time.perf_counter()
     try:
         proc = subprocess.run(cmd, cwd=cwd, env=env, capture_output=True, text=True, timeout=timeout)
@@ -231,7 +241,8 @@ def main(argv=None) -> int:
     ap.add_argument("--list", action="store_true", help="list the mutations and exit")
     ap.add_argument("--only", nargs="+", metavar="NAME", help="run these mutations only")
     ap.add_argument("--jobs", type=int, default=2, help="mutations run at once (default 2)")
-    ap.add_argument("--no-baseline", action="store_true", help="skip the clean run of the killer files")
+    ap.add_argument("--no-clean-check", action="store_true",
+                    help="skip running the killing tests on the unmodified package at the end")
     ap.add_argument("--timeout", type=int, default=1200, help="seconds per pytest run")
     args = ap.parse_args(argv)
     names = [m.name for m in MUTANTS]
@@ -260,16 +271,6 @@ def main(argv=None) -> int:
             print("a pytest run would not import the package copy (check PYTHONPATH and the install)", file=sys.stderr)
             return 2
     t0 = time.perf_counter()
-    if not args.no_baseline:
-        killers = sorted({f for m in chosen for f in m.killers})  # (a file and one of its tests: pytest runs it once)
-        with tempfile.TemporaryDirectory(prefix="mutant-clean-") as tmp:
-            copy_package(Path(tmp))
-            rc, out, wall = pytest(killers, Path(tmp), args.timeout)
-        print(f"clean run of {len(killers)} killer files: rc {rc} in {wall:.0f} s", flush=True)
-        if rc != 0:
-            print(out[-4000:], file=sys.stderr)
-            print("the killer files fail without any mutation; fix them first", file=sys.stderr)
-            return 2
     results = []
     with ThreadPoolExecutor(max(1, args.jobs)) as pool:
         for r in pool.map(lambda m: run_mutant(m, args.timeout), chosen):
@@ -281,7 +282,20 @@ def main(argv=None) -> int:
     for r in survived:
         print(f"\n--- {r['name']} survived; pytest's last output:\n{r['tail']}", file=sys.stderr)
     print(f"{len(results) - len(survived)} of {len(results)} mutations killed in {time.perf_counter() - t0:.0f} s")
-    return 1 if survived else 0
+    if survived:
+        return 1
+    ids = {r["by"] for r in results if r["by"] and r["by"].startswith("tests/")}
+    killing = sorted({k.split("[")[0] if "[" in k and not k.endswith("]") else k for k in ids})  # ids with spaces
+    if args.no_clean_check or not killing:
+        return 0
+    with tempfile.TemporaryDirectory(prefix="mutant-clean-") as tmp:  # a kill counts only if its test passes
+        copy_package(Path(tmp))
+        rc, out, wall = pytest([k.removeprefix("tests/") for k in killing], Path(tmp), args.timeout, stop_first=False)
+    print(f"the {len(killing)} killing tests on the unmodified package: {'pass' if rc == 0 else 'FAIL'} ({wall:.0f} s)")
+    if rc != 0:
+        print(out[-4000:], file=sys.stderr)
+        return 2
+    return 0
 
 
 if __name__ == "__main__":

@@ -50,6 +50,7 @@ def test_conservative_gap_matches_numpy(temperature):
     np.testing.assert_allclose(gap, ref, rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.slow  # two CQL programs; the sweep's vmap over runs is checked in the fast tier (test_finetune)
 def test_vmapped_agents_equal_single_agents():
     cfg = cql.CQLConfig(SPEC, num_random=3, bc_steps=2)
     hp = cql.CQLHParams.create(SPEC.action_dim)

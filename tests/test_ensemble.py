@@ -97,14 +97,14 @@ def test_vmapped_member_apply_equals_separate_applies():
     actor = E.init_members(spec.init_actor, jax.random.key(1), 4)
     obs = jax.random.normal(jax.random.key(2), (8, 5))
     act = jnp.tanh(jax.random.normal(jax.random.key(3), (8, 3)))
-    q = E.apply_members(spec.critic_apply, critic, obs, act)
-    mu, log_std = E.apply_members(spec.actor_apply, actor, obs)
+    q, (mu, log_std) = jax.jit(lambda c, a: (E.apply_members(spec.critic_apply, c, obs, act),
+                                             E.apply_members(spec.actor_apply, a, obs)))(critic, actor)
     assert q.shape == (4, 2, 8) and mu.shape == (4, 8, 3)
+    one = jax.jit(lambda c, a: (spec.critic_apply(c, obs, act), spec.actor_apply(a, obs)[0]))
     for i in range(4):
-        ci = jax.tree.map(lambda x: x[i], critic)
-        ai = jax.tree.map(lambda x: x[i], actor)
-        np.testing.assert_allclose(q[i], spec.critic_apply(ci, obs, act), rtol=1e-6, atol=1e-7)
-        np.testing.assert_allclose(mu[i], spec.actor_apply(ai, obs)[0], rtol=1e-6, atol=1e-7)
+        qi, mui = one(npref.member(critic, i), npref.member(actor, i))
+        np.testing.assert_allclose(q[i], qi, rtol=1e-6, atol=1e-7)
+        np.testing.assert_allclose(mu[i], mui, rtol=1e-6, atol=1e-7)
         np.testing.assert_allclose(q[i], npref.twin_q(npref.member(critic, i), obs, act), rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(log_std[i], npref.actor(npref.member(actor, i), obs)[1], rtol=1e-5, atol=1e-6)
 

@@ -136,7 +136,8 @@ def test_mjx_rollout_parity(name, impl):
         assert first_termination(tr.terminated[e, :n]) == (n if ref["terminated"][e] else None)
 
 
-@pytest.mark.parametrize("impl", ["jax", pytest.param("warp", marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("impl", ["jax", "warp"])
 def test_mjx_halfcheetah_short_horizon_parity(impl):
     """HalfCheetah under random actions is chaotic (C MuJoCo itself, started 1e-8 away, leaves
     its own trajectory by O(1) within 50 steps), so float32 MJX is checked from every state of
@@ -203,7 +204,7 @@ def test_mjx_float64_parity_over_50_steps():
 
 
 # ---------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("name", ENV_NAMES)
+@pytest.mark.parametrize("name", [n if n == "hopper" else pytest.param(n, marks=pytest.mark.slow) for n in ENV_NAMES])
 def test_reset_distribution_matches_gymnasium(name):
     env_m, env_x = make_env(name, "mujoco"), make_env(name, "mjx")
     n = 4000
@@ -291,7 +292,8 @@ def test_termination_autoreset_and_episode_stats():
     np.testing.assert_allclose(np.asarray(state.episode_return), ep_return, rtol=1e-5, atol=1e-5)
 
 
-@pytest.mark.parametrize("backend", ["mujoco", pytest.param("mjx", marks=pytest.mark.slow)])
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["mujoco", "mjx"])
 def test_jit_vmap_scan(backend):
     """step (and step_begin / step_end) vmapped over a leading runs axis [R, B] inside a jitted
     scan, with truncation."""
@@ -363,6 +365,7 @@ def test_make_env():
         make_env("hopper", "brax")
 
 
+@pytest.mark.slow
 def test_bench_envs_smoke():
     from upq_jax.bench.env import bench_envs
 

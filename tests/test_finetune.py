@@ -50,10 +50,26 @@ def one_run_epoch(state, hp, offline, n_chunks, loop=LOOP):
     return state, {**stats, **m}
 
 
+def assert_collected_by(actor, key, online, t):
+    """The first t ring rows are `collect`'s transitions from a run whose key was `key` and whose
+    ensemble actor was `actor`: actions tanh(mu_E + std_E eps) of the ensemble policy (Eq. 2) at
+    their observations, eps the collection key's normal draws, one env's steps in order."""
+    on = jax.tree.map(np.asarray, online)
+    heads = [npref.actor(npref.member(actor, i), on.obs[:t]) for i in range(jax.tree.leaves(actor)[0].shape[0])]
+    mu_e, std_e = npref.mixture_moments(np.stack([m for m, _ in heads]), np.exp(np.stack([ls for _, ls in heads])))
+    _, k_collect = jax.random.split(key)
+    eps = np.asarray(jax.vmap(lambda k: jax.random.normal(k, (1, SPEC.action_dim))[0])(jax.random.split(k_collect, t)))
+    np.testing.assert_allclose(on.action[:t], np.tanh(mu_e + std_e * eps), rtol=1e-5, atol=1e-6)
+    assert np.abs(on.action[:t]).mean() > 0.3  # sampled actions, not the near-zero means of a fresh actor
+    going_on = ~(on.terminated[: t - 1] | on.truncated[: t - 1])  # step t + 1 starts at step t's s'
+    np.testing.assert_array_equal(on.obs[1:t][going_on], on.next_obs[: t - 1][going_on])
+
+
 def test_sweep_equals_separate_runs():
     """Two epochs (the first with 2 update chunks) of a 2-run sweep, the vmapped program, against
     each run's un-vmapped collect and train: same states (agent, density net, replay, env, keys)
-    and metrics; the agents took 2 x + 1 x `updates` steps."""
+    and metrics; the agents took 2 x + 1 x `updates` steps; the first epoch's collection played
+    the stochastic ensemble policy of the starting agent."""
     betas = [0.1, 0.0]
     keys = jax.random.split(jax.random.key(1), 2)
     epoch = F.make_epoch_fn(ENV, LOOP)
@@ -67,6 +83,7 @@ def test_sweep_equals_separate_runs():
             alone, ma = one_run_epoch(alone, hp(betas[r]), OFF, n_chunks)
         mine = pytree.index(together, r)
         assert int(mine.agent.step) == int(alone.agent.step) == 3 * LOOP.updates
+        assert_collected_by(AGENT.actor, pytree.index(start, r).key, alone.replay.online, LOOP.env_steps)
         for a, b in zip(arrays(mine.replace(env=None)), arrays(alone.replace(env=None)), strict=True):
             np.testing.assert_allclose(a, b, rtol=1e-4, atol=1e-5)
         # C MuJoCo's float64 state travels as raw bits: compare it as float64
@@ -78,27 +95,6 @@ def test_sweep_equals_separate_runs():
     assert int(together.replay.count[0]) == 2 * LOOP.env_steps
     assert np.all(np.asarray(m["online_fraction"]) > 0)
     assert not np.allclose(m["target_mean"][0], m["target_mean"][1])  # the betas make the runs differ
-
-
-def test_collection_plays_the_stochastic_ensemble_policy():
-    """`collect` writes env_steps transitions whose actions are tanh(mu_E + std_E eps) of the
-    ensemble policy (Eq. 2) at their observations, eps the collection key's normal draws."""
-    st = pytree.index(F.init_runs(jax.random.split(jax.random.key(7), 1), AGENT, OFF, ENV, LOOP, capacity=100,
-                                  density_hidden=(32, 32)), 0)
-    new, stats = jax.jit(F.collect, static_argnums=(2, 3))(st, OFF, ENV, LOOP)
-    t = LOOP.env_steps
-    assert int(new.replay.count) == t and int(new.env_steps) == t
-    obs, act = np.asarray(new.replay.online.obs[:t], np.float64), np.asarray(new.replay.online.action[:t])
-    assert np.abs(act).mean() > 0.3  # sampled actions, not the near-zero means of a fresh actor
-    heads = [npref.actor(npref.member(AGENT.actor, i), obs) for i in range(AGENT.config.n_members)]
-    mu_e, std_e = npref.mixture_moments(np.stack([m for m, _ in heads]), np.exp(np.stack([ls for _, ls in heads])))
-    _, k_collect = jax.random.split(st.key)
-    eps = np.stack([np.asarray(jax.random.normal(k, (1, SPEC.action_dim)))[0]
-                    for k in jax.random.split(k_collect, t)])
-    np.testing.assert_allclose(act, np.tanh(mu_e + std_e * eps), rtol=1e-5, atol=1e-6)
-    on = jax.tree.map(np.asarray, new.replay.online)
-    going_on = ~(on.terminated[: t - 1] | on.truncated[: t - 1])  # one env: step t + 1 starts at step t's s'
-    np.testing.assert_array_equal(on.obs[1:t][going_on], on.next_obs[: t - 1][going_on])
 
 
 def step_density(obs_dim, action_dim, hidden=(4, 4)):
@@ -267,6 +263,7 @@ def test_resume_equals_uninterrupted(tmp_path, deferred):
         np.testing.assert_array_equal(np.asarray(r.get("critic_loss", 0.0)), np.asarray(rb.get("critic_loss", 0.0)))
 
 
+@pytest.mark.slow  # test_evaluate.py checks this evaluation's returns against gymnasium
 def test_eval_returns_shape():
     st = F.init_runs(jax.random.split(jax.random.key(4), 2), AGENT, OFF, ENV, LOOP, capacity=100)
     ret = F.make_eval_fn(ENV, SPEC, 3)(st.agent.actor, jax.random.split(jax.random.key(0), 2))

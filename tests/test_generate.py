@@ -219,6 +219,7 @@ def test_rewards_and_next_obs_resimulate(medium):
     np.testing.assert_array_equal(tr.terminated, rows["terminals"][idx])
 
 
+@pytest.mark.slow
 def test_halfcheetah_time_limit_and_resimulation(tmp_path):
     """One 1200-step stream: a 1000-step episode ending by time limit, then a cut one."""
     path = tmp_path / "halfcheetah_random-v2.hdf5"
@@ -233,6 +234,7 @@ def test_halfcheetah_time_limit_and_resimulation(tmp_path):
     np.testing.assert_allclose(tr.next_obs, rows["next_observations"][idx], atol=1e-5, rtol=0)
 
 
+@pytest.mark.slow
 def test_deterministic_for_a_seed(policies, tmp_path):
     def build(name, seed, chunk=None):
         build_dataset("hopper-medium", tmp_path / name, size=600, num_envs=2, seed=seed,
@@ -279,6 +281,7 @@ def test_dataset_sizes():
     assert effective_num_envs(10, 8) == 5 and effective_num_envs(2500, 3) == 3
 
 
+@pytest.mark.slow
 def test_medium_expert_is_medium_then_expert(policies, tmp_path):
     logs = []
     path = tmp_path / "hopper_medium_expert-v2.hdf5"

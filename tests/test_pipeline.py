@@ -226,6 +226,40 @@ def test_finetune_run_alone_equals_its_row_in_the_sweep(tmp_path, hopper_file, c
                 np.testing.assert_allclose(s[k][1], a[k][0], rtol=1e-3, err_msg=f"epoch {s['epoch']} {k}")
 
 
+def test_finetune_stage_runs_the_first_epoch_first_epoch_multiplier_times(tmp_path, hopper_file, monkeypatch):
+    """The fine-tuning stage's loop asks its epoch program for first_epoch_multiplier update
+    chunks in its first epoch and one in every later epoch (whose updates `finetune.train`
+    repeats; the end-to-end test reads the resulting step counters). The epoch and evaluation
+    programs are stand-ins here, so nothing is compiled."""
+    from upq_jax.agents import cql
+    from upq_jax.networks import AgentSpec
+    from upq_jax.training import finetune as F
+
+    chunks = []
+
+    def fake_epoch_fn(env, loop, phase="epoch", mesh=None, evaluate=False):
+        def epoch(states, hps, offline, n_chunks, *eval_keys):
+            assert bool(eval_keys) == evaluate
+            chunks.append(int(n_chunks))
+            r = states.env_steps.shape[0]
+            m = {"train_episodes": np.zeros(r, np.int32), "train_return_sum": np.zeros(r), "critic_loss": np.ones(r)}
+            if evaluate:
+                m["eval_return"] = np.zeros((r, loop.eval_episodes))
+            return states.replace(env_steps=states.env_steps + loop.env_steps), m
+
+        return epoch
+
+    monkeypatch.setattr(F, "make_epoch_fn", fake_epoch_fn)
+    monkeypatch.setattr(F, "make_eval_fn", lambda env, spec, n, mesh=None: lambda a, keys: np.zeros((len(keys), n)))
+    agents = P.init_agents(jax.random.key(0), cql.CQLConfig(AgentSpec(11, 3, (8, 8))), 2)
+    ens = P.save_ensemble(tmp_path / "ens.msgpack", agents, {"task": "hopper-medium"})
+    rc, cap = run(["finetune", "--task", "hopper-medium", "--preset", "test", "--data.dataset", str(hopper_file),
+                   "--no-progress", "--ensemble", str(ens), "--out", str(tmp_path / "r"), "--finetune.epochs", "4",
+                   "--finetune.first-epoch-multiplier", "3"], capsys=None)
+    assert rc == 0
+    assert chunks == [3, 1, 1, 1]
+
+
 @pytest.mark.slow
 def test_pretrain_eval_on_host_gives_the_rows_of_device_eval(tmp_path, hopper_file, capsys):
     """--pretrain.eval-on host (a CPU worker thread beside the next epoch) and device: the same

@@ -3,7 +3,10 @@
 import re
 from pathlib import Path
 
+import pytest
 
+
+@pytest.mark.slow  # the example's 256-wide nets, one update and a 4-run sweep
 def test_readme_api_example_runs(capsys):
     text = (Path(__file__).parents[1] / "README.md").read_text()
     section = text.split("## Using the jitted pieces from your own JAX code", 1)[1]
