@@ -10,7 +10,7 @@ ARGS   ?=
 # pytest workers: one per core, at most 4 (each holds a few GB of compiled programs)
 WORKERS ?= -n auto --maxprocesses 4
 
-.PHONY: install lock test test-all run table1 bench lint clean
+.PHONY: install lock test test-all mutants run table1 bench lint clean
 
 # the exact versions the suite passed with (requirements.lock), then the package itself
 $(STAMP): $(LOCK) pyproject.toml
@@ -31,9 +31,14 @@ lock: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest $(WORKERS) -m "not slow" $(ARGS)
 
-# everything
+# everything: every test, then the mutation check
 test-all: $(STAMP)
 	$(BIN)/python -m pytest $(WORKERS) $(ARGS)
+	$(BIN)/python tests/mutants.py
+
+# the mutation check alone (tests/mutants.py): each listed one-line bug must fail the fast tier
+mutants: $(STAMP)
+	$(BIN)/python tests/mutants.py
 
 run: $(STAMP)
 	$(BIN)/python -m upq_jax run --task $(TASK) --preset $(PRESET) $(ARGS)

@@ -186,10 +186,11 @@ def preset(name: str) -> tuple[DataConfig, PretrainConfig, FinetuneConfig]:
     data, pre, fine = DataConfig(), PretrainConfig(), FinetuneConfig()
     if name == "quick":
         data.size = 100_000
-        pre = dataclasses.replace(pre, epochs=20, steps_per_epoch=500, hidden=(128, 128), bc_steps=2_000,
-                                  eval_every=10, ckpt_every=10, eval_episodes=5)
+        pre = dataclasses.replace(pre, epochs=10, steps_per_epoch=500, hidden=(128, 128), batch_size=128,
+                                  num_random=4, bc_steps=1_000, eval_every=5, ckpt_every=5, eval_episodes=5)
         fine = dataclasses.replace(fine, epochs=10, env_steps_per_epoch=500, updates_per_epoch=500,
-                                   first_epoch_multiplier=1, eval_episodes=5, final_eval_episodes=5, ckpt_every=5)
+                                   first_epoch_multiplier=1, batch_size=128, density_batch_size=128,
+                                   eval_episodes=5, final_eval_episodes=5, ckpt_every=5)
     elif name == "test":
         data.size = 4_000
         pre = dataclasses.replace(pre, n_agents=2, epochs=2, steps_per_epoch=20, batch_size=32,
