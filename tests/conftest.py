@@ -4,8 +4,10 @@ import warnings
 
 os.environ.setdefault("JAX_PLATFORMS", "cpu")
 os.environ.setdefault("JAX_DEFAULT_MATMUL_PRECISION", "highest")
-# jaxlib's CPU thread pool can deadlock on concurrent large batched Cholesky factorisations (MJX)
-os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
+# jaxlib's CPU thread pool can deadlock on concurrent large batched Cholesky factorisations (MJX);
+# the tests' programs are compiled once and run briefly, so LLVM's lowest optimisation level (about
+# half the compile time of the default) makes a cold run faster
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false --xla_backend_optimization_level=0")
 sys.path.insert(0, os.path.dirname(__file__))
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 

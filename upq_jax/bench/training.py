@@ -63,11 +63,11 @@ def bench_update(
 
 def bench_pretrain(n_agents: tuple[int, ...] = (4,), steps: int = 1000, batch: int = 256, hidden=(256, 256),
                    env_name: str = "walker2d", size: int = 1_000_000, repeats: int = 3,
-                   unrolls: tuple[int, ...] = (1,)) -> list[dict]:
+                   unrolls: tuple[int, ...] = (1,), precision: str = "default") -> list[dict]:
     """CQL updates/s for N vmapped agents, per N and scan unroll factor (one epoch = one jitted
-    scan of `steps` updates)."""
+    scan of `steps` updates), at one matmul `precision` (`upq_jax.networks`)."""
     env = make_env(env_name, "mujoco")
-    spec = AgentSpec(env.obs_dim, env.action_dim, tuple(hidden))
+    spec = AgentSpec(env.obs_dim, env.action_dim, tuple(hidden), precision)
     cfg = cql.CQLConfig(spec)
     hp = cql.CQLHParams.create(env.action_dim)
     data = random_dataset(jax.random.key(0), env.obs_dim, env.action_dim, size)
@@ -82,7 +82,8 @@ def bench_pretrain(n_agents: tuple[int, ...] = (4,), steps: int = 1000, batch: i
         med, times = time_fn(lambda states=states, keys=keys: epoch(states, keys, data, hp), repeats)
         records.append({
             "bench": "pretrain", "n_agents": n, "unroll": unroll, "steps": steps, "batch": batch,
-            "hidden": list(hidden), "dataset_size": size, "compile_s": compile_s, "seconds_per_epoch": med,
+            "hidden": list(hidden), "precision": precision, "dataset_size": size, "compile_s": compile_s,
+            "seconds_per_epoch": med,
             "updates_per_s_per_agent": steps / med,
             "minutes_per_1M_updates_all_agents": 1e6 / (steps / med) / 60, "times": times, **device_info(),
         })
@@ -90,12 +91,13 @@ def bench_pretrain(n_agents: tuple[int, ...] = (4,), steps: int = 1000, batch: i
 
 
 def finetune_inputs(runs: int, loop, env_name: str = "hopper", backend: str = "mujoco", hidden=(256, 256),
-                    size: int = 1_000_000, epochs: int = 200):
+                    size: int = 1_000_000, epochs: int = 200, precision: str = "default"):
     """(env, spec, offline [size], states [runs], hparams [runs]) of a benchmark sweep: a freshly
-    initialised 4-member agent, a random dataset, betas 0, 0.01, 0.02, ... (speed does not
-    depend on the values), an online ring for `epochs` epochs of `loop.env_steps` steps."""
+    initialised 4-member agent (networks at matmul `precision`), a random dataset, betas 0, 0.01,
+    0.02, ... (speed does not depend on the values), an online ring for `epochs` epochs of
+    `loop.env_steps` steps."""
     env = make_env(env_name, backend)
-    spec = AgentSpec(env.obs_dim, env.action_dim, tuple(hidden))
+    spec = AgentSpec(env.obs_dim, env.action_dim, tuple(hidden), precision)
     offline = random_dataset(jax.random.key(0), env.obs_dim, env.action_dim, size).transitions
     agent = upq.init(jax.random.key(1), upq.UPQConfig(spec, 4))
     states = F.init_runs(jax.random.split(jax.random.key(2), runs), agent, offline, env, loop,
