@@ -21,6 +21,7 @@ def batch_of(key, b=32, spec=SPEC):
     return random_batch(key, spec, b)
 
 
+@pytest.mark.slow  # test_updates_numpy.py checks the conservative term inside a whole update in the fast tier
 @pytest.mark.parametrize("temperature", [1.0, 0.5])
 def test_conservative_gap_matches_numpy(temperature):
     critic = SPEC.init_critic(jax.random.key(0))
@@ -72,6 +73,7 @@ def test_vmapped_agents_equal_single_agents():
             np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6)
 
 
+@pytest.mark.slow  # a learning check (hundreds of updates); the fast tier checks the update's math
 def test_cql_gap_opens_on_good_policy_data():
     """On data of one good deterministic policy, Q(s, a_data) ends above Q(s, a_random)."""
     spec = AgentSpec(3, 1, (32, 32))

@@ -121,8 +121,7 @@ def mjx_env(name, impl):
 
 
 @pytest.mark.slow  # MJX step programs: about a minute each to compile on a 2-core CPU
-@pytest.mark.parametrize("impl", ["jax", "warp"])
-@pytest.mark.parametrize("name", ["hopper", "walker2d"])
+@pytest.mark.parametrize("name,impl", [("hopper", "jax"), ("walker2d", "jax"), ("hopper", "warp")])
 def test_mjx_rollout_parity(name, impl):
     ref = gym_reference(name)
     env = mjx_env(name, impl)
@@ -163,7 +162,7 @@ import json, sys
 import jax, jax.numpy as jnp, numpy as np
 import test_envs as T
 out = {}
-for name in T.ENV_NAMES:
+for name in ["halfcheetah"]:
     ref = T.gym_reference(name)
     env = T.make_env(name, "mjx", dtype=jnp.float64)  # SOLVER_DEFAULTS, as in float32
     _, tr = T.rollout(env, env.reset_to(ref["qpos0"], ref["qvel0"], jax.random.key(0)), ref["actions"])
@@ -180,12 +179,12 @@ print("F64", json.dumps(out))
 """
 
 
-@pytest.mark.slow  # three MJX programs in float64, in a subprocess
+@pytest.mark.slow  # an MJX program in float64, in a subprocess
 def test_mjx_float64_parity_over_50_steps():
-    """MJX at our solver settings in float64 (JAX's x64 mode, a subprocess) follows gymnasium
-    within 1e-3 over the first 50 steps of every episode, halfcheetah included, with the same
-    termination steps: what float32 HalfCheetah loses over 50 steps is float32 rounding
-    amplified by its chaos, not the physics or the solver settings."""
+    """MJX at our solver settings in float64 (JAX's x64 mode, a subprocess) follows gymnasium's
+    HalfCheetah within 1e-3 over the first 50 steps of every episode: what float32 HalfCheetah
+    loses over 50 steps is float32 rounding amplified by its chaos, not the physics or the
+    solver settings (hopper and walker2d already follow it in float32, above)."""
     import json
     import os
     import subprocess

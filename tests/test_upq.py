@@ -74,6 +74,7 @@ def test_beta_zero_member_target_is_off2onrl():
         np.testing.assert_allclose(y[i], ref, rtol=1e-4, atol=1e-4)
 
 
+@pytest.mark.slow  # test_finetune.py compares the vmapped sweep with un-vmapped runs in the fast tier
 def test_vmapped_update_over_betas_equals_separate_updates():
     state = perturbed_state()
     batch = make_batch(jax.random.key(1))
@@ -104,6 +105,7 @@ def test_new_beta_never_retraces():
     assert len(traces) == 1
 
 
+@pytest.mark.slow  # a learning check; the fast tier checks the update against numpy
 def test_repeated_updates_reduce_critic_loss():
     state = upq.init(jax.random.key(0), upq.UPQConfig(SPEC, N))
     batch = make_batch(jax.random.key(1), b=64)
