@@ -3,7 +3,6 @@ tiny, in a tmp MINARI_DATASETS_PATH) read by id, folder and main_data.hdf5, and 
 Minari source; sources that must exist fail in one line; the summary names its data source and
 calls only D4RL's own data comparable with the paper."""
 
-import contextlib
 import os
 import warnings
 
@@ -21,17 +20,7 @@ gym = pytest.importorskip("gymnasium")
 HOPPER = (11, 3)
 
 
-@contextlib.contextmanager
-def datasets_path(root):
-    old = os.environ.get("MINARI_DATASETS_PATH")
-    os.environ["MINARI_DATASETS_PATH"] = os.fspath(root)
-    try:
-        yield
-    finally:
-        if old is None:
-            del os.environ["MINARI_DATASETS_PATH"]
-        else:
-            os.environ["MINARI_DATASETS_PATH"] = old
+datasets_path = M._datasets_path  # the reader's own: Minari reads the variable on each call
 
 
 def collect(dataset_id: str, episodes: int, steps: int, seed: int) -> None:
