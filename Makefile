@@ -31,10 +31,10 @@ lock: $(STAMP)
 test: $(STAMP)
 	$(BIN)/python -m pytest $(WORKERS) -m "not slow" $(ARGS)
 
-# everything: every test, then the mutation check
+# everything: every test, then the mutation check (its killing tests have just passed unmodified)
 test-all: $(STAMP)
 	$(BIN)/python -m pytest $(WORKERS) $(ARGS)
-	$(BIN)/python tests/mutants.py
+	$(BIN)/python tests/mutants.py --no-clean-check
 
 # the mutation check alone (tests/mutants.py): each listed one-line bug must fail the fast tier
 mutants: $(STAMP)
