@@ -137,7 +137,7 @@ def cpu_notice(st, steps: int = 5) -> str | None:
             f"on this machine ({jax.devices()[0].device_kind}, {os.cpu_count()} cores; {per_update:.3f} s per update "
             f"of the {cfg.n_agents} agents, timed now), fine-tuning {len(fine.betas) * fine.seeds} runs x "
             f"{fine.epochs * fine.updates_per_epoch:,} updates on top; `make run PRESET=quick` (--preset quick) "
-            "takes minutes (NOT comparable to the paper)")
+            "takes about 7 minutes on a 2-core CPU (NOT comparable to the paper)")
 
 
 @dataclasses.dataclass
