@@ -38,8 +38,8 @@ from upq_jax import pytree
 from upq_jax.agents import sac
 from upq_jax.checkpoint import write_atomic
 from upq_jax.data import episode_returns_from_rows
-from upq_jax.data.replay_record import from_stream, save_record
 from upq_jax.data.policies import policy_dir, save_policy
+from upq_jax.data.replay_record import from_stream, save_record
 from upq_jax.distributions import tanh_gaussian_sample
 from upq_jax.envs import D4RL_RETURN_MEANS, ENV_NAMES, REPLAY_SIZES, make_env, normalized_score
 from upq_jax.networks import AgentSpec

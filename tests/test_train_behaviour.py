@@ -10,8 +10,8 @@ import pytest
 from scripts import ROOT
 
 from upq_jax.data import episode_returns_from_rows
-from upq_jax.data.replay_record import load_record, resimulate
 from upq_jax.data.policies import load_policy
+from upq_jax.data.replay_record import load_record, resimulate
 
 TINY = ["--env", "hopper", "--steps", "90", "--epoch-steps", "30", "--seeds", "2", "--batch", "16",
         "--hidden", "8", "8", "--snapshot-every", "1", "--eval-every", "1", "--eval-episodes", "1",
