@@ -12,15 +12,13 @@ the record gives the mean episode length, which sets the saving.
 from __future__ import annotations
 
 import argparse
-import datetime
-import subprocess
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from upq_jax.bench import device_info, time_fn
+from upq_jax.bench import record_header, time_fn
 from upq_jax.checkpoint import write_json
 from upq_jax.envs import make_env
 from upq_jax.networks import AgentSpec
@@ -64,9 +62,7 @@ def main(argv=None) -> int:
                      "return_mean": float(r0.mean()), "seconds_all_stepped": t0, "seconds_held": t1,
                      "speedup": t0 / t1})
         print(rows[-1], flush=True)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    write_json(a.out, {"bench": "eval_hold_ab", "date": datetime.date.today().isoformat(), "commit": commit,
-                       "rows": rows, **device_info()})
+    write_json(a.out, {**record_header("eval_hold_ab"), "rows": rows})
     return 0
 
 

@@ -16,16 +16,14 @@ learned is a separate comparison of whole runs (docs/performance.md).
 from __future__ import annotations
 
 import argparse
-import datetime
 import statistics
-import subprocess
 import time
 from pathlib import Path
 
 import jax
 
 from upq_jax.agents import cql
-from upq_jax.bench import device_info
+from upq_jax.bench import record_header
 from upq_jax.bench.common import random_dataset
 from upq_jax.bench.training import finetune_inputs
 from upq_jax.checkpoint import write_json
@@ -54,12 +52,13 @@ def cql_case(precision: str, size: int, steps: int):
 
 
 def finetune_case(precision: str, runs: int, size: int, steps: int, episodes: int):
+    """(evaluation site, an epoch, a first epoch of 10 update chunks)."""
     site = "train" if runs >= TRAIN_EVAL_MIN_RUNS and jax.default_backend() != "cpu" else "collect"
     loop = F.LoopConfig(env_steps=steps, updates=steps, eval_episodes=episodes, eval_in=site)
     env, _, offline, states, hps = finetune_inputs(runs, loop, size=size, precision=precision)
     fn = F.make_epoch_fn(env, loop, "epoch", evaluate=True)
     eval_keys = jax.random.split(jax.random.key(3), runs)
-    return site, (lambda n: fn(states, hps, offline, n, eval_keys))
+    return site, (lambda: fn(states, hps, offline, 1, eval_keys)), (lambda: fn(states, hps, offline, 10, eval_keys))
 
 
 def main(argv=None) -> int:
@@ -70,27 +69,24 @@ def main(argv=None) -> int:
     p.add_argument("--small", action="store_true", help="CPU sizes: 100 updates / env steps, 10k dataset")
     a = p.parse_args(argv)
     steps, size = (100, 10_000) if a.small else (1000, 1_000_000)
-    cases, compile_s = {}, {}
+    cases, first_epochs, compile_s = {}, {}, {}  # (stage, precision, agents or runs) -> ...
     for prec in a.precisions:
         t0 = time.perf_counter()
         cases[("cql", prec, 4)] = ("-", cql_case(prec, size, steps))
         for runs in (1, 16):
-            site, fn = finetune_case(prec, runs, size, steps, 5)
-            cases[("finetune", prec, runs)] = (site, fn)
+            site, epoch, first = finetune_case(prec, runs, size, steps, 5)
+            cases[("finetune", prec, runs)], first_epochs[("finetune", prec, runs)] = (site, epoch), first
         for key, (_, fn) in cases.items():
             if key[1] == prec:
-                compile_s[key] = seconds(fn) if key[0] == "cql" else seconds(lambda fn=fn: fn(1))
+                compile_s[key] = seconds(fn)
         print(f"{prec}: compiled in {time.perf_counter() - t0:.0f} s", flush=True)
     times = {k: [] for k in cases}
-    first = {}
     for r in range(a.rounds):
         for key, (_, fn) in cases.items():
-            times[key].append(seconds(fn) if key[0] == "cql" else seconds(lambda fn=fn: fn(1)))
+            times[key].append(seconds(fn))
         print(f"round {r + 1}: " + ", ".join(f"{k[0]} {k[1]} R={k[2]} {v[-1]:.3f} s" for k, v in times.items()),
               flush=True)
-    for key, (_, fn) in cases.items():
-        if key[0] == "finetune":
-            first[key] = seconds(lambda fn=fn: fn(10))
+    first = {key: seconds(fn) for key, fn in first_epochs.items()}
     rows = []
     for key, (site, _) in cases.items():
         stage, prec, n = key
@@ -103,15 +99,13 @@ def main(argv=None) -> int:
             row.update(runs=n, env_steps=steps, updates=steps, eval_episodes=5, eval_site=site,
                        first_epoch_s=first[key], minutes_200_epochs=(199 * med + first[key]) / 60)
         rows.append(row)
+    row_of = dict(zip(cases, rows, strict=True))
     for prec in a.precisions:
-        r1 = next(r for r in rows if r["stage"] == "finetune" and r["precision"] == prec and r["runs"] == 1)
-        r16 = next(r for r in rows if r["stage"] == "finetune" and r["precision"] == prec and r["runs"] == 16)
-        r16["over_one_run"] = r16["seconds_per_epoch"] / r1["seconds_per_epoch"]
+        one, sweep = row_of[("finetune", prec, 1)], row_of[("finetune", prec, 16)]
+        sweep["over_one_run"] = sweep["seconds_per_epoch"] / one["seconds_per_epoch"]
     for row in rows:
         print({k: v for k, v in row.items() if k != "times"}, flush=True)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
-    write_json(a.out, {"bench": "precision_ab", "date": datetime.date.today().isoformat(), "commit": commit,
-                       "small": a.small, "rows": rows, **device_info()})
+    write_json(a.out, {**record_header("precision_ab"), "small": a.small, "rows": rows})
     return 0
 
 

@@ -11,7 +11,7 @@ import importlib.util
 
 import jax
 
-from upq_jax.bench.common import device_info, random_batch, random_dataset, time_fn
+from upq_jax.bench.common import device_info, random_batch, random_dataset, record_header, time_fn
 from upq_jax.bench.data import bench_generate
 from upq_jax.bench.env import bench_envs
 from upq_jax.bench.training import bench_finetune, bench_pretrain, bench_update, finetune_inputs, time_beside_host_eval
@@ -26,6 +26,7 @@ __all__ = [
     "finetune_inputs",
     "random_batch",
     "random_dataset",
+    "record_header",
     "run",
     "time_beside_host_eval",
     "time_fn",

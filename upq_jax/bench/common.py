@@ -1,10 +1,12 @@
-"""What every benchmark shares: the device record, a median timer, synthetic batches and datasets
-(speed does not depend on the values)."""
+"""What every benchmark shares: the device record, a record's header, a median timer, synthetic
+batches and datasets (speed does not depend on the values)."""
 
 from __future__ import annotations
 
+import datetime
 import os
 import platform
+import subprocess
 import time
 from collections.abc import Callable
 
@@ -28,6 +30,15 @@ def device_info() -> dict:
         "matmul_precision": str(jax.config.jax_default_matmul_precision),
         "upq_jax_dir": os.path.dirname(os.path.dirname(os.path.abspath(__file__))),
     }
+
+
+def record_header(bench: str) -> dict:
+    """The head of a benchmark record: its name, today's date, the checkout's short commit (None
+    outside a git checkout) and `device_info()`."""
+    here = os.path.dirname(os.path.abspath(__file__))
+    git = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True)
+    return {"bench": bench, "date": datetime.date.today().isoformat(),
+            "commit": git.stdout.strip() if git.returncode == 0 else None, **device_info()}
 
 
 def time_fn(fn: Callable[[], object], repeats: int = 5) -> tuple[float, list[float]]:
