@@ -1,0 +1,130 @@
+"""The headline speed figures of a Table 1 row on one GPU -> experiments/results/benchmarks/summary.json.
+
+    python experiments/benchmarks/summary.py [--dir experiments/results/benchmarks]
+
+Each figure is read from the newest GPU record that measures it and names that record beside it
+(`<figure>_source`: the file and the row); nothing is typed in by hand. A figure no record
+measures yet is null, with its source null.
+
+- `cql_4x1M_min`: CQL pretraining of 4 vmapped agents for 1M updates each, at the default
+  precision: precision_ab.json's CQL row, else pretrain.json's current code.
+- `finetune_16x200_min`: 16 vmapped fine-tuning runs for 200 epochs (the first trains 10x
+  longer where the record times it): precision_ab.json's 16-run row (5 evaluation episodes per
+  epoch), else finetune.json's 16-run sweep (10 episodes per epoch, 200 equal epochs).
+- `finetune_16_over_1`: that 16-run epoch over the 1-run epoch of the same record, each at
+  the evaluation site the pipeline picks for its run count.
+- `row_end_to_end_min`: one task's whole row (`make run`, paper settings, 4 seeds) as row.json
+  records it.
+- `device`: the GPU of the records (a list where they differ).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from upq_jax.checkpoint import write_json
+from upq_jax.pipeline.placement import TRAIN_EVAL_MIN_RUNS
+
+DEFAULT_DIR = Path(__file__).resolve().parents[2] / "experiments" / "results" / "benchmarks"
+
+
+def _load(d: Path, name: str):
+    path = d / name
+    return json.loads(path.read_text()) if path.exists() else None
+
+
+def _site(runs: int) -> str:
+    """The evaluation site the pipeline uses for `runs` runs on a GPU (upq_jax.pipeline.placement)."""
+    return "train" if runs >= TRAIN_EVAL_MIN_RUNS else "collect"
+
+
+def _from_precision_ab(rec: dict) -> dict:
+    """Figures of a precision_ab.json (its default-precision rows), if it ran at full size on a GPU."""
+    if rec is None or rec.get("small") or rec.get("platform") != "gpu":
+        return {}
+    rows = {(r["stage"], r.get("agents", r.get("runs"))): r for r in rec["rows"] if r["precision"] == "default"}
+    src = f"precision_ab.json ({rec['date']}, {rec['commit']})"
+    out = {}
+    if ("cql", 4) in rows:
+        out["cql_4x1M_min"] = (rows[("cql", 4)]["minutes_4x1M"], f"{src}: cql, 4 agents, default precision",
+                               rec["device"])
+    if ("finetune", 16) in rows and ("finetune", 1) in rows:
+        sweep = rows[("finetune", 16)]
+        out["finetune_16x200_min"] = (sweep["minutes_200_epochs"],
+                                      f"{src}: finetune, 16 runs, {sweep['eval_episodes']} evaluation episodes",
+                                      rec["device"])
+        out["finetune_16_over_1"] = (sweep["seconds_per_epoch"] / rows[("finetune", 1)]["seconds_per_epoch"],
+                                     f"{src}: finetune, 16 runs over 1 run", rec["device"])
+    return out
+
+
+def _gpu_measurements(rec: dict | None):
+    for m in (rec or {}).get("measurements", []):
+        records = [r for r in m["records"] if r.get("platform") == "gpu"]
+        if records:
+            yield m, records
+
+
+def _from_pretrain(rec: dict | None) -> dict:
+    best = None
+    for m, records in _gpu_measurements(rec):
+        for r in records:
+            if r.get("code") == "current" and r.get("n_agents") == 4 and best is None:
+                best = (r["minutes_per_1M_updates_all_agents"],
+                        f"pretrain.json ({m['date']}, {m['commit']}): current code, 4 agents", r["device"])
+    return {"cql_4x1M_min": best} if best else {}
+
+
+def _from_finetune(rec: dict | None) -> dict:
+    for m, records in _gpu_measurements(rec):
+        epochs = {(r["runs"], r["eval_site"]): r["epoch_s"] for r in records if r.get("bench") == "sweep_ratio"}
+        one, sweep = epochs.get((1, _site(1))), epochs.get((16, _site(16)))
+        if one and sweep:
+            src = f"finetune.json ({m['date']}, {m['commit']}): sweep_ratio"
+            device = records[0]["device"]
+            return {"finetune_16x200_min": (200 * sweep / 60, f"{src}, 16 runs, 10 evaluation episodes", device),
+                    "finetune_16_over_1": (sweep / one, f"{src}, 16 runs over 1 run", device)}
+    return {}
+
+
+def _from_row(rec: dict | None) -> dict:
+    if rec is None or rec.get("platform") != "gpu" or rec.get("preset") != "paper":
+        return {}
+    return {"row_end_to_end_min": (rec["wall_s"] / 60, f"row.json ({rec['date']}, {rec['commit']}): {rec['task']}",
+                                   rec["device"])}
+
+
+FIGURES = ("cql_4x1M_min", "finetune_16x200_min", "finetune_16_over_1", "row_end_to_end_min")
+
+
+def summarise(d: Path) -> dict:
+    """The summary of the records in folder `d` (later sources in the list below win)."""
+    found: dict = {}
+    for part in (_from_pretrain(_load(d, "pretrain.json")), _from_finetune(_load(d, "finetune.json")),
+                 _from_precision_ab(_load(d, "precision_ab.json")), _from_row(_load(d, "row.json"))):
+        found.update(part)
+    devices = sorted({dev for _, _, dev in found.values()})
+    out: dict = {"device": devices[0] if len(devices) == 1 else (devices or None)}
+    for name in FIGURES:
+        value, source, _ = found.get(name, (None, None, None))
+        out[name] = None if value is None else round(value, 3)
+        out[f"{name}_source"] = source
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--dir", type=Path, default=DEFAULT_DIR, help="the benchmark records' folder")
+    a = p.parse_args(argv)
+    if not a.dir.is_dir():
+        p.error(f"--dir {a.dir}: no such folder (the benchmark records live in {DEFAULT_DIR})")
+    summary = summarise(a.dir)
+    write_json(a.dir / "summary.json", summary)
+    print(json.dumps(summary, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

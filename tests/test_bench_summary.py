@@ -1,0 +1,67 @@
+"""experiments/benchmarks/summary.py: the headline figures come from the newest GPU record of each,
+at the pipeline's evaluation sites, and the committed summary.json is what the records give."""
+
+import json
+
+from scripts import ROOT, load_script
+
+summary = load_script("experiments/benchmarks/summary.py", "bench_summary")
+
+GPU = {"platform": "gpu", "device": "GPU-A"}
+
+
+def _write(d, name, rec):
+    (d / name).write_text(json.dumps(rec))
+
+
+def _old_records(d):
+    _write(d, "pretrain.json", {"measurements": [{"date": "d1", "commit": "c1", "records": [
+        {"code": "baseline", "n_agents": 4, "minutes_per_1M_updates_all_agents": 11.0, **GPU},
+        {"code": "current", "n_agents": 4, "minutes_per_1M_updates_all_agents": 10.0, **GPU},
+        {"code": "current", "n_agents": 12, "minutes_per_1M_updates_all_agents": 25.0, **GPU}]}]})
+    _write(d, "finetune.json", {"measurements": [
+        {"date": "d0", "commit": "c0", "records": [  # a CPU measurement: not a headline
+            {"bench": "sweep_ratio", "runs": 1, "eval_site": "collect", "epoch_s": 30.0, "platform": "cpu",
+             "device": "cpu"}]},
+        {"date": "d1", "commit": "c1", "records": [
+            {"bench": "sweep_ratio", "runs": 1, "eval_site": "collect", "epoch_s": 1.0, **GPU},
+            {"bench": "sweep_ratio", "runs": 1, "eval_site": "train", "epoch_s": 1.5, **GPU},
+            {"bench": "sweep_ratio", "runs": 16, "eval_site": "collect", "epoch_s": 3.3, **GPU},
+            {"bench": "sweep_ratio", "runs": 16, "eval_site": "train", "epoch_s": 3.0, **GPU}]}]})
+
+
+def test_figures_from_the_older_records_use_the_pipelines_evaluation_sites(tmp_path):
+    _old_records(tmp_path)
+    s = summary.summarise(tmp_path)
+    assert s["device"] == "GPU-A"
+    assert s["cql_4x1M_min"] == 10.0 and "current code, 4 agents" in s["cql_4x1M_min_source"]
+    assert s["finetune_16x200_min"] == 10.0  # 200 epochs of 3.0 s (16 runs evaluate in the training scan)
+    assert s["finetune_16_over_1"] == 3.0  # over the 1-run epoch evaluated in the collection scan
+    assert s["row_end_to_end_min"] is None and s["row_end_to_end_min_source"] is None
+
+
+def test_a_full_size_gpu_precision_ab_and_a_paper_row_take_over(tmp_path):
+    _old_records(tmp_path)
+    rows = [{"stage": "cql", "precision": p, "agents": 4, "minutes_4x1M": m, "seconds_per_epoch": 0.0}
+            for p, m in (("default", 8.0), ("bfloat16", 5.0))]
+    rows += [{"stage": "finetune", "precision": "default", "runs": r, "seconds_per_epoch": e,
+              "minutes_200_epochs": m, "eval_episodes": 5} for r, e, m in ((1, 1.0, 3.5), (16, 1.8, 6.1))]
+    header = {"date": "d2", "commit": "c2", **GPU, "device": "GPU-B"}
+    _write(tmp_path, "precision_ab.json", {**header, "small": True, "rows": rows})
+    assert summary.summarise(tmp_path)["cql_4x1M_min"] == 10.0  # a --small run is not a headline
+    _write(tmp_path, "precision_ab.json", {**header, "small": False, "rows": rows})
+    _write(tmp_path, "row.json", {**header, "preset": "test", "task": "hopper-medium", "wall_s": 60.0})
+    s = summary.summarise(tmp_path)
+    assert (s["cql_4x1M_min"], s["finetune_16x200_min"], s["finetune_16_over_1"]) == (8.0, 6.1, 1.8)
+    assert all("precision_ab.json (d2, c2)" in s[f"{k}_source"]
+               for k in ("cql_4x1M_min", "finetune_16x200_min", "finetune_16_over_1"))
+    assert s["row_end_to_end_min"] is None  # the test preset's row is not the paper's
+    _write(tmp_path, "row.json", {**header, "preset": "paper", "task": "hopper-medium", "wall_s": 780.0})
+    s = summary.summarise(tmp_path)
+    assert s["row_end_to_end_min"] == 13.0 and "hopper-medium" in s["row_end_to_end_min_source"]
+    assert s["device"] == "GPU-B"
+
+
+def test_the_committed_summary_is_what_the_committed_records_give():
+    d = ROOT / "experiments" / "results" / "benchmarks"
+    assert json.loads((d / "summary.json").read_text()) == summary.summarise(d)
