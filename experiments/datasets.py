@@ -3,6 +3,7 @@ medium-expert / expert) and record their statistics beside D4RL's.
 
     python experiments/datasets.py                       # -> experiments/results/datasets.json
     python experiments/datasets.py --tasks hopper-medium --out /tmp/d.json
+    python experiments/datasets.py --tasks hopper-medium hopper-medium-replay --merge --markdown T.md
 
 Each dataset is generated into the pipeline's cache (`$UPQ_JAX_DATA_DIR`, reused when it is
 already there and still matches the shipped behaviour policies) from the policies of
@@ -10,12 +11,14 @@ already there and still matches the shipped behaviour policies) from the policie
 a terminal or a time-out, as D4RL's files are counted), return_mean, return_std, the normalised
 score, d4rl_return_mean (null where D4RL publishes none), their ratio, seconds, device and the
 sha256 of the policy or record behind it; a dataset whose policy is not shipped gets a row of
-nulls saying what is missing.
+nulls saying what is missing. `--merge` rebuilds only the given tasks and keeps the other rows
+of an existing `--out` (the file and the table then hold them all, in the usual order).
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -51,6 +54,12 @@ def row(task: str, seed: int = 0) -> dict:
             "policy_sha256": d["metadata"].get("policy_sha256")}
 
 
+def merge(old: list[dict], new: list[dict]) -> list[dict]:
+    """`old`'s rows with those of `new`'s tasks replaced or added, in the order of ALL."""
+    by_task = {r["task"]: r for r in old} | {r["task"]: r for r in new}
+    return [by_task[t] for t in ALL if t in by_task]
+
+
 def markdown(rows: list[dict]) -> str:
     """The rows as docs/datasets.md's table."""
     lines = ["| dataset | transitions | episodes | return mean ± std | normalised | D4RL v2 return mean | ratio |",
@@ -73,6 +82,7 @@ def main(argv=None) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("experiments/results/datasets.json"))
     p.add_argument("--markdown", type=Path, default=None, help="also write the table of docs/datasets.md here")
+    p.add_argument("--merge", action="store_true", help="keep the other tasks' rows of an existing --out")
     args = p.parse_args(argv)
     for t in args.tasks:
         if parse_task(t)[1] is None:
@@ -87,6 +97,8 @@ def main(argv=None) -> int:
         print(f"{task:28s} {r['transitions']:>9,} transitions {r['episodes']:>6,} episodes "
               f"return {r['return_mean']:9.1f} +- {r['return_std']:7.1f}  D4RL {r['d4rl_return_mean'] or '-'}"
               f"  ({r['seconds']:.0f} s)", flush=True)
+    if args.merge and args.out.exists():
+        rows = merge(json.loads(args.out.read_text()), rows)
     write_json(args.out, rows)
     print(f"wrote {args.out}")
     if args.markdown:
