@@ -149,7 +149,9 @@ def train(env_name: str, args, log: Log) -> dict:
 
 
 def run_meta(args, spec) -> dict:
+    # "seed" (where a file names one) is the run's index among `seeds` runs drawn from key `--seed`
     return {"algorithm": "SAC (rlkit settings)", "sac_hidden": list(spec.hidden), "seeds": args.seeds,
+            "seed_base": args.seed,
             "batch": args.batch, "lr": args.lr, "env_steps_per_epoch": args.epoch_steps,
             "updates_per_epoch": args.epoch_steps, "device": jax.devices()[0].device_kind}
 
@@ -180,6 +182,7 @@ def select_medium(env_name: str, res: dict, args, out: Path, log: Log) -> dict:
                  "eval_return_std": float(ret[k].std()), "eval_episodes": args.medium_episodes,
                  "eval_sampling": "stochastic"})
     summary = {"env": env_name, "buffer_return_means": buffer_means, "d4rl_medium_replay": want_mr, "seed": seed,
+               "seed_base": args.seed,
                "candidates": [{"env_steps": s, "sampled_return": float(r.mean())}
                               for (s, _), r in zip(res["snapshots"], ret, strict=True)],
                "d4rl_medium": want_m, "medium_steps": steps, "medium_return": float(ret[k].mean()),

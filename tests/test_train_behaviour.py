@@ -15,7 +15,8 @@ from upq_jax.data.replay_record import load_record, resimulate
 
 TINY = ["--env", "hopper", "--steps", "90", "--epoch-steps", "30", "--seeds", "2", "--batch", "16",
         "--hidden", "8", "8", "--snapshot-every", "1", "--eval-every", "1", "--eval-episodes", "1",
-        "--medium-episodes", "2", "--final-episodes", "2", "--expert-candidates", "2"]
+        "--medium-episodes", "2", "--final-episodes", "2", "--expert-candidates", "2", "--seed", "3"]
+SEED_BASE = 3
 
 
 def _train(out, *extra):
@@ -40,6 +41,7 @@ def test_medium_selection_and_expert(tmp_path):
     assert summary["medium_steps"] == best["env_steps"]
     _, _, meta = load_policy("hopper", "medium", tmp_path / "m")
     assert meta["env_steps"] == best["env_steps"] and meta["seed"] == summary["seed"]
+    assert meta["seed_base"] == summary["seed_base"] == SEED_BASE
     rec = load_record(tmp_path / "m" / "hopper-replay.npz")
     assert rec.steps == 90 and rec.meta["seed"] == summary["seed"]
     rows = resimulate(rec)  # checks the record's sha256 of the run's own buffer
