@@ -15,10 +15,13 @@ def _write(d, name, rec):
 
 
 def _old_records(d):
-    _write(d, "pretrain.json", {"measurements": [{"date": "d1", "commit": "c1", "records": [
-        {"code": "baseline", "n_agents": 4, "minutes_per_1M_updates_all_agents": 11.0, **GPU},
-        {"code": "current", "n_agents": 4, "minutes_per_1M_updates_all_agents": 10.0, **GPU},
-        {"code": "current", "n_agents": 12, "minutes_per_1M_updates_all_agents": 25.0, **GPU}]}]})
+    _write(d, "pretrain.json", {"measurements": [
+        {"date": "d0", "commit": "c0", "records": [  # an older GPU measurement: superseded
+            {"code": "current", "n_agents": 4, "minutes_per_1M_updates_all_agents": 12.0, **GPU}]},
+        {"date": "d1", "commit": "c1", "records": [
+            {"code": "baseline", "n_agents": 4, "minutes_per_1M_updates_all_agents": 11.0, **GPU},
+            {"code": "current", "n_agents": 4, "minutes_per_1M_updates_all_agents": 10.0, **GPU},
+            {"code": "current", "n_agents": 12, "minutes_per_1M_updates_all_agents": 25.0, **GPU}]}]})
     _write(d, "finetune.json", {"measurements": [
         {"date": "d0", "commit": "c0", "records": [  # a CPU measurement: not a headline
             {"bench": "sweep_ratio", "runs": 1, "eval_site": "collect", "epoch_s": 30.0, "platform": "cpu",

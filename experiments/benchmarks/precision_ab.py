@@ -29,7 +29,7 @@ from upq_jax.bench.training import finetune_inputs
 from upq_jax.checkpoint import write_json
 from upq_jax.envs import make_env
 from upq_jax.networks import PRECISIONS, AgentSpec
-from upq_jax.pipeline.placement import TRAIN_EVAL_MIN_RUNS
+from upq_jax.pipeline.placement import finetune_auto_site
 from upq_jax.training import finetune as F
 from upq_jax.training import pretrain
 
@@ -53,7 +53,7 @@ def cql_case(precision: str, size: int, steps: int):
 
 def finetune_case(precision: str, runs: int, size: int, steps: int, episodes: int):
     """(evaluation site, an epoch, a first epoch of 10 update chunks)."""
-    site = "train" if runs >= TRAIN_EVAL_MIN_RUNS and jax.default_backend() != "cpu" else "collect"
+    site = finetune_auto_site(runs, beside_accelerator=jax.default_backend() != "cpu")  # C MuJoCo env
     loop = F.LoopConfig(env_steps=steps, updates=steps, eval_episodes=episodes, eval_in=site)
     env, _, offline, states, hps = finetune_inputs(runs, loop, size=size, precision=precision)
     fn = F.make_epoch_fn(env, loop, "epoch", evaluate=True)

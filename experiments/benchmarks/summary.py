@@ -25,7 +25,7 @@ import json
 from pathlib import Path
 
 from upq_jax.checkpoint import write_json
-from upq_jax.pipeline.placement import TRAIN_EVAL_MIN_RUNS
+from upq_jax.pipeline.placement import finetune_auto_site
 
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "experiments" / "results" / "benchmarks"
 
@@ -33,11 +33,6 @@ DEFAULT_DIR = Path(__file__).resolve().parents[2] / "experiments" / "results" / 
 def _load(d: Path, name: str):
     path = d / name
     return json.loads(path.read_text()) if path.exists() else None
-
-
-def _site(runs: int) -> str:
-    """The evaluation site the pipeline uses for `runs` runs on a GPU (upq_jax.pipeline.placement)."""
-    return "train" if runs >= TRAIN_EVAL_MIN_RUNS else "collect"
 
 
 def _from_precision_ab(rec: dict) -> dict:
@@ -61,26 +56,27 @@ def _from_precision_ab(rec: dict) -> dict:
 
 
 def _gpu_measurements(rec: dict | None):
-    for m in (rec or {}).get("measurements", []):
+    """(measurement, its GPU records), newest first (a record's measurements are appended in order)."""
+    for m in reversed((rec or {}).get("measurements", [])):
         records = [r for r in m["records"] if r.get("platform") == "gpu"]
         if records:
             yield m, records
 
 
 def _from_pretrain(rec: dict | None) -> dict:
-    best = None
     for m, records in _gpu_measurements(rec):
         for r in records:
-            if r.get("code") == "current" and r.get("n_agents") == 4 and best is None:
-                best = (r["minutes_per_1M_updates_all_agents"],
-                        f"pretrain.json ({m['date']}, {m['commit']}): current code, 4 agents", r["device"])
-    return {"cql_4x1M_min": best} if best else {}
+            if r.get("code") == "current" and r.get("n_agents") == 4:
+                return {"cql_4x1M_min": (r["minutes_per_1M_updates_all_agents"],
+                                         f"pretrain.json ({m['date']}, {m['commit']}): current code, 4 agents",
+                                         r["device"])}
+    return {}
 
 
 def _from_finetune(rec: dict | None) -> dict:
     for m, records in _gpu_measurements(rec):
         epochs = {(r["runs"], r["eval_site"]): r["epoch_s"] for r in records if r.get("bench") == "sweep_ratio"}
-        one, sweep = epochs.get((1, _site(1))), epochs.get((16, _site(16)))
+        one, sweep = (epochs.get((n, finetune_auto_site(n, beside_accelerator=True))) for n in (1, 16))
         if one and sweep:
             src = f"finetune.json ({m['date']}, {m['commit']}): sweep_ratio"
             device = records[0]["device"]

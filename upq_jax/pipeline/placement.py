@@ -16,6 +16,12 @@ from upq_jax import config as C
 TRAIN_EVAL_MIN_RUNS = 16
 
 
+def finetune_auto_site(runs: int, beside_accelerator: bool) -> str:
+    """Fine-tuning's "auto" evaluation site for `runs` vmapped runs: the training scan from
+    `TRAIN_EVAL_MIN_RUNS` runs beside an accelerator (C MuJoCo backend), else the collection scan."""
+    return "train" if beside_accelerator and runs >= TRAIN_EVAL_MIN_RUNS else "collect"
+
+
 def eval_site(cfg: C.PretrainConfig | C.FinetuneConfig) -> str:
     """Where a stage evaluates: "host" (a CPU worker thread beside the accelerator) or on the
     training device ("device" when pretraining; "collect" or "train" when fine-tuning: in the
@@ -43,7 +49,7 @@ def eval_site(cfg: C.PretrainConfig | C.FinetuneConfig) -> str:
         return cfg.eval_on
     beside_accelerator = cfg.backend == "mujoco" and jax.default_backend() != "cpu"
     if finetune:
-        return "train" if beside_accelerator and len(cfg.betas) * cfg.seeds >= TRAIN_EVAL_MIN_RUNS else inline
+        return finetune_auto_site(len(cfg.betas) * cfg.seeds, beside_accelerator)
     return "host" if host_ok and beside_accelerator else inline
 
 
