@@ -65,6 +65,20 @@ def test_a_full_size_gpu_precision_ab_and_a_paper_row_take_over(tmp_path):
     assert s["device"] == "GPU-B"
 
 
+def test_a_paper_precision_learning_record_gives_the_cql_figure_of_the_default_precision(tmp_path):
+    _old_records(tmp_path)
+    runs = [{"precision": p, "agents": 4, "minutes_4x1M": m} for p, m in (("default", 11.5), ("bfloat16", 7.0))]
+    head = {"date": "d3", "commit": "c3", **GPU, "task": "walker2d-medium", "runs": runs}
+    for off in ({"preset": "test", "extra_args": []}, {"preset": "paper", "extra_args": ["--pretrain.epochs", "5"]},
+                {"preset": "paper", "extra_args": [], "platform": "cpu"}):
+        _write(tmp_path, "precision_learning.json", {**head, **off})
+        assert summary.summarise(tmp_path)["cql_4x1M_min"] == 10.0  # not a whole paper-setting GPU run
+    _write(tmp_path, "precision_learning.json", {**head, "preset": "paper", "extra_args": []})
+    s = summary.summarise(tmp_path)
+    assert s["cql_4x1M_min"] == 11.5 and "precision_learning.json (d3, c3)" in s["cql_4x1M_min_source"]
+    assert s["finetune_16x200_min"] == 10.0  # the fine-tuning figures stay finetune.json's
+
+
 def test_the_committed_summary_is_what_the_committed_records_give():
     d = ROOT / "experiments" / "results" / "benchmarks"
     assert json.loads((d / "summary.json").read_text()) == summary.summarise(d)

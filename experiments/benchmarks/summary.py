@@ -7,7 +7,9 @@ Each figure is read from the newest GPU record that measures it and names that r
 measures yet is null, with its source null.
 
 - `cql_4x1M_min`: CQL pretraining of 4 vmapped agents for 1M updates each, at the default
-  precision: precision_ab.json's CQL row, else pretrain.json's current code.
+  precision (`PretrainConfig.precision`): precision_learning.json's whole paper-setting run of
+  that precision (evaluations and checkpoints included), else precision_ab.json's CQL row, else
+  pretrain.json's current code.
 - `finetune_16x200_min`: 16 vmapped fine-tuning runs for 200 epochs (the first trains 10x
   longer where the record times it): precision_ab.json's 16-run row (5 evaluation episodes per
   epoch), else finetune.json's 16-run sweep (10 episodes per epoch, 200 equal epochs).
@@ -25,6 +27,7 @@ import json
 from pathlib import Path
 
 from upq_jax.checkpoint import write_json
+from upq_jax.config import FinetuneConfig, PretrainConfig
 from upq_jax.pipeline.placement import finetune_auto_site
 
 DEFAULT_DIR = Path(__file__).resolve().parents[2] / "experiments" / "results" / "benchmarks"
@@ -39,7 +42,9 @@ def _from_precision_ab(rec: dict) -> dict:
     """Figures of a precision_ab.json (its default-precision rows), if it ran at full size on a GPU."""
     if rec is None or rec.get("small") or rec.get("platform") != "gpu":
         return {}
-    rows = {(r["stage"], r.get("agents", r.get("runs"))): r for r in rec["rows"] if r["precision"] == "default"}
+    default = {"cql": PretrainConfig().precision, "finetune": FinetuneConfig().precision}
+    rows = {(r["stage"], r.get("agents", r.get("runs"))): r for r in rec["rows"]
+            if r["precision"] == default[r["stage"]]}
     src = f"precision_ab.json ({rec['date']}, {rec['commit']})"
     out = {}
     if ("cql", 4) in rows:
@@ -53,6 +58,19 @@ def _from_precision_ab(rec: dict) -> dict:
         out["finetune_16_over_1"] = (sweep["seconds_per_epoch"] / rows[("finetune", 1)]["seconds_per_epoch"],
                                      f"{src}: finetune, 16 runs over 1 run", rec["device"])
     return out
+
+
+def _from_precision_learning(rec: dict | None) -> dict:
+    """The CQL figure of a precision_learning.json: its paper-setting run at the default precision."""
+    if rec is None or rec.get("platform") != "gpu" or rec.get("preset") != "paper" or rec.get("extra_args"):
+        return {}
+    default = PretrainConfig().precision
+    for r in rec["runs"]:
+        if r["precision"] == default and r["agents"] == 4:
+            src = (f"precision_learning.json ({rec['date']}, {rec['commit']}): {rec['task']}, the whole pretraining "
+                   f"run, {default} precision")
+            return {"cql_4x1M_min": (r["minutes_4x1M"], src, rec["device"])}
+    return {}
 
 
 def _gpu_measurements(rec: dict | None):
@@ -99,7 +117,8 @@ def summarise(d: Path) -> dict:
     """The summary of the records in folder `d` (later sources in the list below win)."""
     found: dict = {}
     for part in (_from_pretrain(_load(d, "pretrain.json")), _from_finetune(_load(d, "finetune.json")),
-                 _from_precision_ab(_load(d, "precision_ab.json")), _from_row(_load(d, "row.json"))):
+                 _from_precision_ab(_load(d, "precision_ab.json")),
+                 _from_precision_learning(_load(d, "precision_learning.json")), _from_row(_load(d, "row.json"))):
         found.update(part)
     devices = sorted({dev for _, _, dev in found.values()})
     out: dict = {"device": devices[0] if len(devices) == 1 else (devices or None)}

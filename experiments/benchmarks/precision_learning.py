@@ -1,0 +1,130 @@
+"""CQL pretraining at two matmul precisions, whole runs: what the agents learn and how long it takes.
+
+    python experiments/benchmarks/precision_learning.py OUT.json [--task walker2d-medium]
+        [--work DIR] [--precisions default bfloat16] [--preset paper] [-- ARGS...]
+
+For each precision, one after the other on one machine, `python -m upq_jax pretrain --task TASK
+--preset PRESET --pretrain.precision P --out WORK/P` in a fresh process (the same seeds, so the
+runs differ by their precision alone; after `--`: more `pretrain` arguments). A results folder
+whose stage is complete is reused as the pipeline reuses it (its record keeps its wall time), so
+an interrupted comparison resumes where it stopped.
+
+OUT.json holds, per precision: the pretraining stage's wall seconds as its metrics record them
+(compile, evaluations and checkpoints included) and the minutes that make 1M updates of all
+agents; each agent's final evaluation return and the ensemble's; the per-epoch curves of the
+agents' mean critic loss, CQL gap and Q on the data (every `--every`th epoch). Then, for the
+final returns and each curve, the precision's difference from the first precision (the
+baseline) against the seed spread: the Welch standard error of the difference of two means over
+the agents, sqrt(s_a^2 / n + s_b^2 / n). A difference within 2 of those is "within the seed
+spread"; a curve's `within_fraction` is the share of its compared epochs that are.
+`experiments/benchmarks/summary.py` reads the default precision's minutes as the headline CQL
+figure once such a record exists at the paper's settings on a GPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from upq_jax.bench import record_header
+from upq_jax.checkpoint import write_json
+from upq_jax.networks import PRECISIONS
+
+CURVES = ("critic_loss", "cql_gap", "q_data")
+
+
+def read_jsonl(path: Path) -> list[dict]:
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def run_summary(folder: Path, every: int) -> dict:
+    """What one precision's pretraining folder records: time, final returns, curves."""
+    rows = read_jsonl(folder / "pretrain" / "metrics.jsonl")
+    done = json.loads((folder / "pretrain" / "done.json").read_text())
+    config = json.loads((folder / "config.json").read_text())["pretrain"]
+    final = done["final_eval"]
+    updates = config["epochs"] * config["steps_per_epoch"]
+    picked = [r for r in rows if r["epoch"] % every == 0 or r["epoch"] == rows[-1]["epoch"]]
+    return {
+        "folder": str(folder), "precision": config["precision"], "agents": config["n_agents"],
+        "updates_per_agent": updates, "wall_s": rows[-1]["wall_s"],
+        "minutes_4x1M": rows[-1]["wall_s"] / 60 * 1e6 / updates,
+        "final_epoch": final.get("epoch"), "return_agents": list(map(float, final["return_agents"])),
+        "return_ensemble": float(final["return_ensemble"]),
+        "curves": {"epoch": [r["epoch"] for r in picked],
+                   **{k: [list(map(float, r[k])) for r in picked] for k in CURVES}},
+    }
+
+
+def within_spread(a, b) -> dict:
+    """The difference of the means of b and a (samples over agents) against its Welch standard error."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    se = float(np.sqrt(a.var(ddof=1) / a.size + b.var(ddof=1) / b.size))
+    diff = float(b.mean() - a.mean())
+    return {"mean_a": float(a.mean()), "mean_b": float(b.mean()), "diff": diff, "se": se,
+            "within": bool(abs(diff) <= 2 * se)}
+
+
+def compare(base: dict, other: dict) -> dict:
+    """`other` against `base`: the final returns and each curve over the epochs both recorded."""
+    out = {"baseline": base["precision"], "precision": other["precision"],
+           "speedup": base["wall_s"] / other["wall_s"],
+           "final_return": within_spread(base["return_agents"], other["return_agents"])}
+    epochs_b = {e: i for i, e in enumerate(base["curves"]["epoch"])}
+    common = [(epochs_b[e], j) for j, e in enumerate(other["curves"]["epoch"]) if e in epochs_b]
+    for k in CURVES:
+        tests = [within_spread(base["curves"][k][i], other["curves"][k][j]) for i, j in common]
+        last = tests[-1] if tests else None
+        out[k] = {"epochs_compared": len(tests),
+                  "within_fraction": float(np.mean([t["within"] for t in tests])) if tests else None,
+                  "last": last}
+    return out
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("out", type=Path, help="the record to write (JSON)")
+    p.add_argument("--task", default="walker2d-medium")
+    p.add_argument("--work", type=Path, default=Path("precision_learning"),
+                   help="where the runs' results folders go (WORK/<precision>; reused when complete)")
+    p.add_argument("--precisions", nargs="+", default=["default", "bfloat16"],
+                   help=f"the first is the baseline; valid: {', '.join(PRECISIONS)}")
+    p.add_argument("--preset", default="paper", help="the pipeline's preset (summary.py reads paper records only)")
+    p.add_argument("--every", type=int, default=10, help="keep every k-th epoch of the curves in the record")
+    argv = sys.argv[1:] if argv is None else list(argv)
+    cut = argv.index("--") if "--" in argv else len(argv)
+    a, extra = p.parse_args(argv[:cut]), argv[cut + 1:]
+    bad = [x for x in a.precisions if x not in PRECISIONS]
+    if bad or len(set(a.precisions)) != len(a.precisions) or len(a.precisions) < 2:
+        p.error(f"--precisions {' '.join(a.precisions)}: give two or more distinct of {', '.join(PRECISIONS)}")
+    if a.every < 1:
+        p.error(f"--every {a.every}: must be at least 1")
+    runs = []
+    for prec in a.precisions:
+        folder = a.work / prec
+        cmd = [sys.executable, "-m", "upq_jax", "pretrain", "--task", a.task, "--preset", a.preset,
+               "--pretrain.precision", prec, "--out", str(folder), "--no-progress", *extra]
+        print(f"precision_learning: {prec}: {' '.join(cmd[1:])}", flush=True)
+        t0 = time.perf_counter()
+        rc = subprocess.run(cmd).returncode
+        if rc != 0:
+            print(f"precision_learning.py: `{' '.join(cmd[1:])}` exited with {rc}; no record written", file=sys.stderr)
+            return rc
+        runs.append({**run_summary(folder, a.every), "process_s": time.perf_counter() - t0})
+    # the header after the runs: asking JAX for the device makes this process take it
+    record = {**record_header("precision_learning"), "task": a.task, "preset": a.preset, "extra_args": extra,
+              "runs": runs, "comparisons": [compare(runs[0], r) for r in runs[1:]]}
+    write_json(a.out, record)
+    brief = {k: v for k, v in record.items() if k != "runs"}
+    print(json.dumps(brief, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
