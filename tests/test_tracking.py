@@ -13,7 +13,7 @@ import pytest
 from upq_jax import cli, tracking
 from upq_jax.checkpoint import Checkpointer, read_jsonl
 from upq_jax.data import write_d4rl
-from upq_jax.training import runner
+from upq_jax.training import pretrain, runner
 
 # ----------------------------------------------------------------------------- runner.on_row
 
@@ -283,3 +283,53 @@ def test_wandb_offline_runs_read_back(logged):
     np.testing.assert_allclose([h["return"] for h in history], [r["return"] for r in want], rtol=1e-6)
     ids = json.loads((logged / "finetune" / "wandb.json").read_text())["ids"]
     assert len(ids) == 2 and all(any(i in f for f in files) for i in ids)
+
+
+@pytest.mark.slow  # two pretraining processes through the CLI
+def test_a_resumed_stage_continues_its_wandb_runs(tmp_path, monkeypatch):
+    """Interrupted (ctrl-c in epoch 3) and run again: the same W&B run ids, and the two processes'
+    offline histories of each run hold every epoch once, in order."""
+    pytest.importorskip("wandb")
+    rng = np.random.default_rng(0)
+    n = 3000
+    obs = rng.normal(size=(n, 11)).astype(np.float32)
+    term = np.zeros(n, bool)
+    term[::97] = True
+    write_d4rl(tmp_path / "hopper_medium-v2.hdf5", {
+        "observations": obs, "actions": rng.uniform(-1, 1, (n, 3)).astype(np.float32),
+        "next_observations": np.roll(obs, -1, 0), "rewards": rng.normal(size=n).astype(np.float32),
+        "terminals": term, "timeouts": np.zeros(n, bool)})
+    for var in ("WANDB_DIR", "WANDB_CONFIG_DIR", "WANDB_CACHE_DIR"):
+        monkeypatch.setenv(var, str(tmp_path / "wandb_home"))
+    monkeypatch.setenv("WANDB_MODE", "offline")
+    out = tmp_path / "res"
+    args = ["pretrain", "--task", "hopper-medium", "--preset", "test", "--data.dataset",
+            str(tmp_path / "hopper_medium-v2.hdf5"), "--no-progress", "--pretrain.epochs", "3", "--log", "wandb",
+            "--out", str(out)]
+    real, calls = pretrain.make_epoch_fn, []
+
+    def stops_in_epoch_3(*a, **k):
+        fn = real(*a, **k)
+
+        def epoch(*x):
+            calls.append(1)
+            if len(calls) == 3:
+                raise KeyboardInterrupt
+            return fn(*x)
+
+        return epoch
+
+    monkeypatch.setattr(pretrain, "make_epoch_fn", stops_in_epoch_3)
+    assert cli.main(args) == 130
+    ids = json.loads((out / "pretrain" / "wandb.json").read_text())["ids"]
+    monkeypatch.setattr(pretrain, "make_epoch_fn", real)
+    assert cli.main(args) == 0
+    assert json.loads((out / "pretrain" / "wandb.json").read_text())["ids"] == ids and len(ids) == 2
+    steps = {i: [] for i in ids}
+    files = sorted(glob.glob(str(out / "wandb" / "offline-run-*" / "run-*.wandb")))  # by start time
+    assert len(files) == 4  # each agent's run, opened by both processes
+    for f in files:
+        records = wandb_records(f)
+        (run,) = [r.run for r in records if r.WhichOneof("record_type") == "run"]
+        steps[run.run_id] += [r.history.step.num for r in records if r.WhichOneof("record_type") == "history"]
+    assert steps == {i: [1, 2, 3] for i in ids}
