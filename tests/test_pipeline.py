@@ -1,7 +1,6 @@
 """End to end through the CLI (preset `test`): results folder, caching, resume, user errors."""
 
 import json
-import re
 import shutil
 import sys
 
@@ -9,9 +8,8 @@ import jax
 import mujoco
 import numpy as np
 import pytest
+from cli_runs import interrupt_then_resume, run, write_random_hopper
 
-from upq_jax import cli
-from upq_jax.data import write_d4rl
 from upq_jax.pipeline import folder as results_folder
 from upq_jax.pipeline import placement
 from upq_jax.training import pretrain as P
@@ -20,25 +18,7 @@ from upq_jax.training import pretrain as P
 @pytest.fixture(scope="module")
 def hopper_file(tmp_path_factory):
     """A small D4RL-layout hopper file (random data; speed and plumbing only)."""
-    rng = np.random.default_rng(0)
-    n = 3000
-    obs = rng.normal(size=(n, 11)).astype(np.float32)
-    term = np.zeros(n, bool)
-    term[::97] = True
-    timeouts = np.zeros(n, bool)
-    timeouts[499::500] = True
-    timeouts &= ~term
-    path = tmp_path_factory.mktemp("d4rl") / "hopper_medium-v2.hdf5"
-    write_d4rl(path, {"observations": obs, "actions": rng.uniform(-1, 1, (n, 3)).astype(np.float32),
-                      "next_observations": np.roll(obs, -1, 0), "rewards": rng.normal(size=n).astype(np.float32),
-                      "terminals": term, "timeouts": timeouts})
-    return path
-
-
-def run(args, capsys=None):
-    rc = cli.main(args)
-    out = capsys.readouterr() if capsys else None
-    return rc, out
+    return write_random_hopper(tmp_path_factory.mktemp("d4rl") / "hopper_medium-v2.hdf5")
 
 
 def agent_steps_per_epoch(monkeypatch):
@@ -98,42 +78,6 @@ def test_run_end_to_end_then_cached(tmp_path, monkeypatch, capsys):
     assert json.loads((out / "dataset.json").read_text())["source"] == "generated"
     rc, cap = run(args, capsys)
     assert rc == 0 and "[pretrain] done already" in cap.out and "[finetune] done already" in cap.out
-
-
-class MachineLost(Exception):
-    """Stands for the process dying mid-epoch (no handler runs, nothing is saved)."""
-
-
-def interrupt_then_resume(module, args, monkeypatch, capsys, how):
-    """Run `args` with every epoch function from `module.make_epoch_fn` stopping on the 3rd
-    epoch call overall, then run `args` again. how: "kill" (the process dies in epoch 3: the
-    run resumes from its last periodic checkpoint) or "ctrl-c" (SIGINT in epoch 3: the run
-    checkpoints epoch 2, says so in one line and exits 130)."""
-    real, calls = module.make_epoch_fn, []
-
-    def flaky(*a, **k):
-        fn = real(*a, **k)
-
-        def wrapped(*args):
-            calls.append(1)
-            if len(calls) == 3:
-                raise MachineLost if how == "kill" else KeyboardInterrupt
-            return fn(*args)
-
-        return wrapped
-
-    monkeypatch.setattr(module, "make_epoch_fn", flaky)
-    if how == "kill":
-        with pytest.raises(MachineLost):
-            cli.main(args)
-    else:
-        rc, cap = run(args, capsys)
-        err = cap.err.strip().splitlines()
-        assert rc == 130 and len(err) == 1, cap.err
-        assert re.search(r"^stopped: \w+: interrupted after 2 of \d+ epochs; last checkpoint: \S+/ckpt/2; run the "
-                         r"same command again to resume$", err[0]), err[0]
-    monkeypatch.setattr(module, "make_epoch_fn", real)
-    return run(args, capsys)
 
 
 @pytest.mark.slow  # each: three pretraining runs through the CLI

@@ -9,10 +9,10 @@ import struct
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from cli_runs import interrupt_then_resume, write_random_hopper
 
 from upq_jax import cli, tracking
 from upq_jax.checkpoint import Checkpointer, read_jsonl
-from upq_jax.data import write_d4rl
 from upq_jax.training import pretrain, runner
 
 # ----------------------------------------------------------------------------- runner.on_row
@@ -192,15 +192,7 @@ def logged(tmp_path_factory):
     pytest.importorskip("tensorboardX")
     pytest.importorskip("wandb")
     tmp = tmp_path_factory.mktemp("logged")
-    rng = np.random.default_rng(0)
-    n = 3000
-    obs = rng.normal(size=(n, 11)).astype(np.float32)
-    term = np.zeros(n, bool)
-    term[::97] = True
-    write_d4rl(tmp / "hopper_medium-v2.hdf5", {
-        "observations": obs, "actions": rng.uniform(-1, 1, (n, 3)).astype(np.float32),
-        "next_observations": np.roll(obs, -1, 0), "rewards": rng.normal(size=n).astype(np.float32),
-        "terminals": term, "timeouts": np.zeros(n, bool)})
+    write_random_hopper(tmp / "hopper_medium-v2.hdf5", timeouts_every=None)
     mp = pytest.MonkeyPatch()
     mp.setenv("WANDB_MODE", "offline")
     mp.setenv("WANDB_DIR", str(tmp / "wandb_home"))
@@ -286,50 +278,24 @@ def test_wandb_offline_runs_read_back(logged):
 
 
 @pytest.mark.slow  # two pretraining processes through the CLI
-def test_a_resumed_stage_continues_its_wandb_runs(tmp_path, monkeypatch):
-    """Interrupted (ctrl-c in epoch 3) and run again: the same W&B run ids, and the two processes'
-    offline histories of each run hold every epoch once, in order."""
+def test_a_resumed_stage_continues_its_wandb_runs(tmp_path, monkeypatch, capsys):
+    """Interrupted (ctrl-c in epoch 3) and run again: each W&B run is continued under its id, and
+    the two processes' offline histories of it hold every epoch once, in order."""
     pytest.importorskip("wandb")
-    rng = np.random.default_rng(0)
-    n = 3000
-    obs = rng.normal(size=(n, 11)).astype(np.float32)
-    term = np.zeros(n, bool)
-    term[::97] = True
-    write_d4rl(tmp_path / "hopper_medium-v2.hdf5", {
-        "observations": obs, "actions": rng.uniform(-1, 1, (n, 3)).astype(np.float32),
-        "next_observations": np.roll(obs, -1, 0), "rewards": rng.normal(size=n).astype(np.float32),
-        "terminals": term, "timeouts": np.zeros(n, bool)})
     for var in ("WANDB_DIR", "WANDB_CONFIG_DIR", "WANDB_CACHE_DIR"):
         monkeypatch.setenv(var, str(tmp_path / "wandb_home"))
     monkeypatch.setenv("WANDB_MODE", "offline")
     out = tmp_path / "res"
-    args = ["pretrain", "--task", "hopper-medium", "--preset", "test", "--data.dataset",
-            str(tmp_path / "hopper_medium-v2.hdf5"), "--no-progress", "--pretrain.epochs", "3", "--log", "wandb",
+    args = ["pretrain", "--task", "hopper-medium", "--preset", "test", "--no-progress", "--pretrain.epochs", "3",
+            "--data.dataset", str(write_random_hopper(tmp_path / "hopper_medium-v2.hdf5")), "--log", "wandb",
             "--out", str(out)]
-    real, calls = pretrain.make_epoch_fn, []
-
-    def stops_in_epoch_3(*a, **k):
-        fn = real(*a, **k)
-
-        def epoch(*x):
-            calls.append(1)
-            if len(calls) == 3:
-                raise KeyboardInterrupt
-            return fn(*x)
-
-        return epoch
-
-    monkeypatch.setattr(pretrain, "make_epoch_fn", stops_in_epoch_3)
-    assert cli.main(args) == 130
+    assert interrupt_then_resume(pretrain, args, monkeypatch, capsys, "ctrl-c")[0] == 0
     ids = json.loads((out / "pretrain" / "wandb.json").read_text())["ids"]
-    monkeypatch.setattr(pretrain, "make_epoch_fn", real)
-    assert cli.main(args) == 0
-    assert json.loads((out / "pretrain" / "wandb.json").read_text())["ids"] == ids and len(ids) == 2
-    steps = {i: [] for i in ids}
-    files = sorted(glob.glob(str(out / "wandb" / "offline-run-*" / "run-*.wandb")))  # by start time
-    assert len(files) == 4  # each agent's run, opened by both processes
-    for f in files:
+    steps, opened = {i: [] for i in ids}, {i: 0 for i in ids}
+    for f in sorted(glob.glob(str(out / "wandb" / "offline-run-*" / "run-*.wandb"))):  # by start time
         records = wandb_records(f)
         (run,) = [r.run for r in records if r.WhichOneof("record_type") == "run"]
+        opened[run.run_id] += 1
         steps[run.run_id] += [r.history.step.num for r in records if r.WhichOneof("record_type") == "history"]
+    assert len(ids) == 2 and opened == {i: 2 for i in ids}  # each agent's run, opened by both processes
     assert steps == {i: [1, 2, 3] for i in ids}

@@ -1,0 +1,70 @@
+"""Helpers of the tests that drive the CLI end to end: a small random D4RL-layout hopper file, a CLI
+call with its captured output, and an interrupted run resumed."""
+
+import re
+
+import numpy as np
+import pytest
+
+from upq_jax import cli
+from upq_jax.data import write_d4rl
+
+
+def write_random_hopper(path, timeouts_every: int | None = 500):
+    """A 3000-row hopper file of random data (speed and plumbing only): terminals every 97 rows,
+    time-outs every `timeouts_every` rows (None: none). Returns `path`."""
+    rng = np.random.default_rng(0)
+    n = 3000
+    obs = rng.normal(size=(n, 11)).astype(np.float32)
+    term = np.zeros(n, bool)
+    term[::97] = True
+    timeouts = np.zeros(n, bool)
+    if timeouts_every:
+        timeouts[timeouts_every - 1::timeouts_every] = True
+    timeouts &= ~term
+    write_d4rl(path, {"observations": obs, "actions": rng.uniform(-1, 1, (n, 3)).astype(np.float32),
+                      "next_observations": np.roll(obs, -1, 0), "rewards": rng.normal(size=n).astype(np.float32),
+                      "terminals": term, "timeouts": timeouts})
+    return path
+
+
+def run(args, capsys=None):
+    rc = cli.main(args)
+    out = capsys.readouterr() if capsys else None
+    return rc, out
+
+
+class MachineLost(Exception):
+    """Stands for the process dying mid-epoch (no handler runs, nothing is saved)."""
+
+
+def interrupt_then_resume(module, args, monkeypatch, capsys, how):
+    """Run `args` with every epoch function from `module.make_epoch_fn` stopping on the 3rd
+    epoch call overall, then run `args` again. how: "kill" (the process dies in epoch 3: the
+    run resumes from its last periodic checkpoint) or "ctrl-c" (SIGINT in epoch 3: the run
+    checkpoints epoch 2, says so in one line and exits 130)."""
+    real, calls = module.make_epoch_fn, []
+
+    def flaky(*a, **k):
+        fn = real(*a, **k)
+
+        def wrapped(*args):
+            calls.append(1)
+            if len(calls) == 3:
+                raise MachineLost if how == "kill" else KeyboardInterrupt
+            return fn(*args)
+
+        return wrapped
+
+    monkeypatch.setattr(module, "make_epoch_fn", flaky)
+    if how == "kill":
+        with pytest.raises(MachineLost):
+            cli.main(args)
+    else:
+        rc, cap = run(args, capsys)
+        err = cap.err.strip().splitlines()
+        assert rc == 130 and len(err) == 1, cap.err
+        assert re.search(r"^stopped: \w+: interrupted after 2 of \d+ epochs; last checkpoint: \S+/ckpt/2; run the "
+                         r"same command again to resume$", err[0]), err[0]
+    monkeypatch.setattr(module, "make_epoch_fn", real)
+    return run(args, capsys)
