@@ -1,7 +1,7 @@
 """CQL pretraining at two matmul precisions, whole runs: what the agents learn and how long it takes.
 
     python experiments/benchmarks/precision_learning.py OUT.json [--task walker2d-medium]
-        [--work DIR] [--precisions default bfloat16] [--preset paper] [-- ARGS...]
+        [--work DIR] [--precisions default bfloat16] [--preset paper] [--every K] [-- ARGS...]
 
 For each precision, one after the other on one machine, `python -m upq_jax pretrain --task TASK
 --preset PRESET --pretrain.precision P --out WORK/P` in a fresh process (the same seeds, so the
@@ -91,8 +91,9 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("out", type=Path, help="the record to write (JSON)")
     p.add_argument("--task", default="walker2d-medium")
-    p.add_argument("--work", type=Path, default=Path("precision_learning"),
-                   help="where the runs' results folders go (WORK/<precision>; reused when complete)")
+    p.add_argument("--work", type=Path, default=None,
+                   help="where the runs' results folders go (WORK/<precision>; reused when complete; "
+                        "default results/precision_learning/<task>, as the pipeline's results/<task>)")
     p.add_argument("--precisions", nargs="+", default=["default", "bfloat16"],
                    help=f"the first is the baseline; valid: {', '.join(PRECISIONS)}")
     p.add_argument("--preset", default="paper", help="the pipeline's preset (summary.py reads paper records only)")
@@ -105,9 +106,10 @@ def main(argv=None) -> int:
         p.error(f"--precisions {' '.join(a.precisions)}: give two or more distinct of {', '.join(PRECISIONS)}")
     if a.every < 1:
         p.error(f"--every {a.every}: must be at least 1")
+    work = a.work or Path("results") / "precision_learning" / a.task
     runs = []
     for prec in a.precisions:
-        folder = a.work / prec
+        folder = work / prec
         cmd = [sys.executable, "-m", "upq_jax", "pretrain", "--task", a.task, "--preset", a.preset,
                "--pretrain.precision", prec, "--out", str(folder), "--no-progress", *extra]
         print(f"precision_learning: {prec}: {' '.join(cmd[1:])}", flush=True)
