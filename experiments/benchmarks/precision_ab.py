@@ -1,6 +1,6 @@
 """A/B in one process: the matmul precisions of the networks on the two costs of a Table 1 row.
 
-    python experiments/benchmarks/precision_ab.py OUT.json [--precisions default bfloat16]
+    python experiments/benchmarks/precision_ab.py OUT.json [--precisions default bfloat16] [--stages cql finetune]
 
 - CQL pretraining: one epoch of 1000 updates of 4 vmapped agents (batch 256, 256 x 256, a 1M
   transition dataset), and the minutes that make 1M updates;
@@ -67,13 +67,16 @@ def main(argv=None) -> int:
     p.add_argument("--precisions", nargs="+", default=["default", "bfloat16"], choices=PRECISIONS)
     p.add_argument("--rounds", type=int, default=3, help="timing rounds (each times every case once)")
     p.add_argument("--small", action="store_true", help="CPU sizes: 100 updates / env steps, 10k dataset")
+    p.add_argument("--stages", nargs="+", default=["cql", "finetune"], choices=["cql", "finetune"],
+                   help="which costs to time (both by default)")
     a = p.parse_args(argv)
     steps, size = (100, 10_000) if a.small else (1000, 1_000_000)
     cases, first_epochs, compile_s = {}, {}, {}  # (stage, precision, agents or runs) -> ...
     for prec in a.precisions:
         t0 = time.perf_counter()
-        cases[("cql", prec, 4)] = ("-", cql_case(prec, size, steps))
-        for runs in (1, 16):
+        if "cql" in a.stages:
+            cases[("cql", prec, 4)] = ("-", cql_case(prec, size, steps))
+        for runs in (1, 16) if "finetune" in a.stages else ():
             site, epoch, first = finetune_case(prec, runs, size, steps, 5)
             cases[("finetune", prec, runs)], first_epochs[("finetune", prec, runs)] = (site, epoch), first
         for key, (_, fn) in cases.items():
@@ -100,12 +103,12 @@ def main(argv=None) -> int:
                        first_epoch_s=first[key], minutes_200_epochs=(199 * med + first[key]) / 60)
         rows.append(row)
     row_of = dict(zip(cases, rows, strict=True))
-    for prec in a.precisions:
+    for prec in a.precisions if "finetune" in a.stages else ():
         one, sweep = row_of[("finetune", prec, 1)], row_of[("finetune", prec, 16)]
         sweep["over_one_run"] = sweep["seconds_per_epoch"] / one["seconds_per_epoch"]
     for row in rows:
         print({k: v for k, v in row.items() if k != "times"}, flush=True)
-    write_json(a.out, {**record_header("precision_ab"), "small": a.small, "rows": rows})
+    write_json(a.out, {**record_header("precision_ab"), "small": a.small, "stages": a.stages, "rows": rows})
     return 0
 
 
