@@ -33,14 +33,10 @@ from pathlib import Path
 import numpy as np
 
 from upq_jax.bench import record_header
-from upq_jax.checkpoint import write_json
+from upq_jax.checkpoint import read_jsonl, write_json
 from upq_jax.networks import PRECISIONS
 
 CURVES = ("critic_loss", "cql_gap", "q_data")
-
-
-def read_jsonl(path: Path) -> list[dict]:
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
 
 
 def run_summary(folder: Path, every: int) -> dict:
