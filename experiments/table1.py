@@ -7,12 +7,15 @@
 
 Running: each task of --tasks (default: the 12 of `upq_jax.envs.TASKS`) goes through the
 product's CLI, ``python -m upq_jax run --task T --preset paper --finetune.seeds 4
---finetune.betas 0.1 0.01 0.001 0 --out <results>/<T>`` (options after ``--`` are passed on),
-one process per task. A task whose ``finetune/done.json`` already holds every requested
-(beta, seed) is not started again; any other is handed to the pipeline, which skips its
-finished stages and resumes an unfinished one (a folder made with other settings stops with the
-pipeline's error; pass ``-- --force`` to redo it). A failed task is reported, the others go on,
-and the script exits 2 after tabulating.
+--finetune.betas 0.1 0.01 0.001 0 --out <work>/<T>`` (options after ``--`` are passed on),
+one process per task. A task whose published folder ``<results>/<T>`` has a
+``finetune/done.json`` holding every requested (beta, seed) is not started again; any other is
+handed to the pipeline, which skips its finished stages and resumes an unfinished one (a folder
+made with other settings stops with the pipeline's error; pass ``-- --force`` to redo it). A
+finished run is published (`upq_jax.pipeline.publish`) into ``<results>/<T>``, replacing what
+was there: the folder without its checkpoints, the metrics gzipped, and the pretrained ensemble
+as ``<ensembles>/<T>.msgpack`` in float16, so that ``--ensemble T`` finds it. A failed task is
+reported, the others go on, and the script exits 2 after tabulating.
 
 Tabulating reads only the results folders ``<results>/<task>`` (or ``<results>/<task>/<preset>``,
 the pipeline's default layout) and writes into --out (default experiments/results):
@@ -39,7 +42,8 @@ the pipeline's default layout) and writes into --out (default experiments/result
   --bootstrap-seed (the same inputs give the same numbers).
 
 A run's evaluations are read from the folder's tidy ``metrics.csv`` when it has one, else from
-``finetune/metrics.jsonl`` (per-run lists, indexed as ``finetune/stage.json``'s "runs").
+``finetune/metrics.jsonl`` or its published ``.gz`` (per-run lists, indexed as
+``finetune/stage.json``'s "runs").
 """
 
 from __future__ import annotations
@@ -58,8 +62,10 @@ import numpy as np
 from upq_jax.checkpoint import read_jsonl, write_atomic, write_json
 from upq_jax.envs import TASKS, normalized_score
 from upq_jax.paper import METHODS, method_name, paper_value
+from upq_jax.pipeline.ensembles import ensemble_dir
 from upq_jax.pipeline.folder import stage_devices
 from upq_jax.pipeline.plots import plot_figure2
+from upq_jax.pipeline.publish import publish
 from upq_jax.pipeline.report import comparable, overrides
 
 BETAS = (0.1, 0.01, 0.001, 0.0)
@@ -274,21 +280,29 @@ def finished(folder: Path, seeds: int, betas: tuple[float, ...]) -> bool:
     return {(float(b), s) for s in range(seeds) for b in betas} <= have
 
 
-def run_missing(tasks: list[str], results: Path, preset: str, seeds: int, betas: tuple[float, ...],
-                extra: list[str]) -> list[str]:
-    """Run each unfinished task through the CLI, one process each; the tasks that failed."""
+def run_missing(tasks: list[str], results: Path, work: Path, ensembles: Path | None, preset: str, seeds: int,
+                betas: tuple[float, ...], extra: list[str]) -> list[str]:
+    """Run each task unfinished in `results` through the CLI in ``work/<task>``, one process each,
+    and publish each finished one into ``results/<task>`` (its ensemble into `ensembles`, unless
+    None); the tasks that failed."""
     failed = []
     for task in tasks:
-        folder = task_folder(results, task, preset)
+        folder, run_dir = task_folder(results, task, preset), work / task
         if finished(folder, seeds, betas):
             print(f"[table1] {task}: fine-tuned already in {folder}; skipped", file=sys.stderr)
             continue
-        cmd = [sys.executable, "-m", "upq_jax", "run", "--task", task, "--preset", preset, "--finetune.seeds",
-               str(seeds), "--finetune.betas", *map(str, betas), "--out", str(folder), *extra]
-        print("[table1] " + " ".join(cmd[1:]), file=sys.stderr)
-        if subprocess.call(cmd) != 0:
-            print(f"[table1] {task}: the run failed; going on", file=sys.stderr)
-            failed.append(task)
+        if not finished(run_dir, seeds, betas):
+            cmd = [sys.executable, "-m", "upq_jax", "run", "--task", task, "--preset", preset, "--finetune.seeds",
+                   str(seeds), "--finetune.betas", *map(str, betas), "--out", str(run_dir), *extra]
+            print("[table1] " + " ".join(cmd[1:]), file=sys.stderr)
+            if subprocess.call(cmd) != 0:
+                print(f"[table1] {task}: the run failed; going on", file=sys.stderr)
+                failed.append(task)
+                continue
+        dest = results / task
+        print(f"[table1] {task}: publishing {run_dir} into {dest}" + (" (replacing it)" if dest.exists() else "")
+              + (f" and its ensemble into {ensembles}" if ensembles is not None else ""), file=sys.stderr)
+        publish(run_dir, dest, ensembles, force=True)
     return failed
 
 
@@ -309,7 +323,12 @@ def main(argv=None) -> int:
     p.add_argument("--preset", default="paper")
     p.add_argument("--seeds", type=int, default=4)
     p.add_argument("--betas", type=float, nargs="+", default=list(BETAS))
-    p.add_argument("--results", type=Path, default=Path("experiments/results"), help="where task folders live")
+    p.add_argument("--results", type=Path, default=Path("experiments/results"),
+                   help="where the published task folders live (read to tabulate)")
+    p.add_argument("--work", type=Path, default=Path("results/table1"),
+                   help="where tasks run (checkpoints, full metrics; resumed from there)")
+    p.add_argument("--ensembles", type=Path, default=ensemble_dir(),
+                   help="where each finished task's float16 ensemble goes, by task name")
     p.add_argument("--out", type=Path, default=Path("experiments/results"))
     p.add_argument("--collect-only", action="store_true", help="tabulate existing results; run nothing")
     p.add_argument("--reps", type=int, default=2000, help="bootstrap replications of the aggregate")
@@ -319,8 +338,8 @@ def main(argv=None) -> int:
     unknown = sorted(set(a.tasks) - set(TASKS))
     if unknown:
         p.error(f"unknown tasks {', '.join(unknown)}; valid: {', '.join(TASKS)}")
-    failed = [] if a.collect_only else run_missing(a.tasks, a.results, a.preset, a.seeds, tuple(a.betas),
-                                                   [x for x in a.extra if x != "--"])
+    failed = [] if a.collect_only else run_missing(a.tasks, a.results, a.work, a.ensembles, a.preset, a.seeds,
+                                                   tuple(a.betas), [x for x in a.extra if x != "--"])
     res = write_outputs(a.results, a.out, a.preset, a.reps, a.bootstrap_seed)
     print(json.dumps({"wrote": res["wrote"], "aggregate_tasks": res["aggregate"]["n_tasks"], "failed": failed}))
     return 2 if failed else 0

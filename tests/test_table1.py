@@ -4,6 +4,7 @@ against numpy, the aggregate against a direct IQM, Figure 2's 12 panels, and wha
 import csv
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -155,18 +156,38 @@ def test_tidy_csv_and_jsonl_read_the_same(results, tmp_path):
     assert table1.read_evaluations(tmp_path / "a") == table1.read_evaluations(results["root"] / "hopper-medium-replay")
 
 
-def test_runs_only_what_is_unfinished(results, monkeypatch):
+def test_runs_only_what_is_unfinished_and_publishes_it(results, monkeypatch, tmp_path):
+    root, work = tmp_path / "results", tmp_path / "work"
+    shutil.copytree(results["root"], root)
+    ret, agents = np.full((3, 4, N_EVALS), 1234.0), np.ones(4)
     calls = []
-    monkeypatch.setattr(table1.subprocess, "call", lambda cmd: calls.append(cmd) or 0)
-    root = results["root"]
-    failed = table1.run_missing(["hopper-medium-replay", "walker2d-medium", "hopper-medium"], root, "paper",
-                                3, BETAS, ["--no-progress"])
+
+    def call(cmd):  # stands for the pipeline: a finished folder where --out says
+        calls.append(cmd)
+        out = cmd[cmd.index("--out") + 1]
+        fake_folder(Path(out), cmd[cmd.index("--task") + 1], ret, agents)
+        return 0
+
+    monkeypatch.setattr(table1.subprocess, "call", call)
+    failed = table1.run_missing(["hopper-medium-replay", "walker2d-medium", "hopper-medium"], root, work, None,
+                                "paper", 3, BETAS, ["--no-progress"])
     assert failed == []  # hopper-medium-replay has 3 seeds; walker2d-medium 2 of the 3 asked; hopper-medium none
     assert [c[c.index("--task") + 1] for c in calls] == ["walker2d-medium", "hopper-medium"]
     assert calls[0][1:] == ["-m", "upq_jax", "run", "--task", "walker2d-medium", "--preset", "paper",
                             "--finetune.seeds", "3", "--finetune.betas", "0.1", "0.01", "0.001", "0.0",
-                            "--out", str(root / "walker2d-medium" / "paper"), "--no-progress"]
-    assert calls[1][calls[1].index("--out") + 1] == str(root / "hopper-medium")
+                            "--out", str(work / "walker2d-medium"), "--no-progress"]
+    assert calls[1][calls[1].index("--out") + 1] == str(work / "hopper-medium")
+    for task in ("walker2d-medium", "hopper-medium"):  # published: the tabulated folder is the new run's
+        assert (root / task / "finetune" / "metrics.jsonl.gz").exists()
+        assert {e["return"] for e in table1.read_evaluations(table1.task_folder(root, task, "paper"))} == {1234.0}
+    calls.clear()
+    assert table1.run_missing(["hopper-medium"], root, work, None, "paper", 3, BETAS, []) == [] and calls == []
+    shutil.rmtree(root / "hopper-medium")  # run already, not published: published again without a run
+    assert table1.run_missing(["hopper-medium"], root, work, None, "paper", 3, BETAS, []) == [] and calls == []
+    assert (root / "hopper-medium" / "finetune" / "done.json").exists()
+    monkeypatch.setattr(table1.subprocess, "call", lambda cmd: 1)
+    assert table1.run_missing(["walker2d-random"], root, work, None, "paper", 3, BETAS, []) == ["walker2d-random"]
+    assert not (root / "walker2d-random").exists()
 
 
 def test_reads_the_pipelines_own_metrics_csv_as_its_jsonl(results, tmp_path):

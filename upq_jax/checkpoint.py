@@ -11,6 +11,7 @@ stored as their raw uint32 data and re-wrapped on restore.
 from __future__ import annotations
 
 import contextlib
+import gzip
 import json
 import os
 import signal
@@ -179,10 +180,30 @@ class MetricsFile:
 
 
 def read_jsonl(path: str | os.PathLike) -> list[dict]:
+    """The rows of a JSON-lines file, or of its gzipped copy ``<path>.gz`` where only that exists
+    (a published results folder's: `upq_jax.pipeline.publish`); [] where neither does."""
     path = Path(path)
-    if not path.exists():
+    packed = path.with_name(path.name + ".gz")
+    if path.exists():
+        text = path.read_text()
+    elif packed.exists():
+        text = gzip.decompress(packed.read_bytes()).decode()
+    else:
         return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return [json.loads(line) for line in text.splitlines() if line.strip()]
+
+
+def to_float16(params, where: str):
+    """A parameter tree as float16 numpy arrays; a one-line error naming `where` if a value overflows."""
+    half = jax.tree.map(lambda x: np.asarray(x, np.float32).astype(np.float16), params)
+    if not all(np.isfinite(x).all() for x in jax.tree.leaves(half)):
+        raise ValueError(f"{where}: parameters overflow float16")
+    return half
+
+
+def to_float32(params):
+    """A parameter tree as float32 numpy arrays (float16 files are read back exactly)."""
+    return jax.tree.map(lambda x: np.asarray(x, np.float32), params)
 
 
 def save_params(path: str | os.PathLike, params, meta: dict[str, Any]) -> Path:

@@ -89,7 +89,7 @@ def tidy_rows(stage: str, task: str, runs: list[dict], row: dict[str, Any]) -> l
 def stage_rows(out: Path, stage: str, task: str) -> list[dict[str, Any]]:
     """The tidy rows of one stage of a results folder (none before it has a metrics row)."""
     d = Path(out) / stage
-    rows = read_jsonl(d / "metrics.jsonl") if (d / "metrics.jsonl").exists() else []
+    rows = read_jsonl(d / "metrics.jsonl")
     if not rows:
         return []
     if stage == "finetune":

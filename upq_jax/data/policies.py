@@ -28,7 +28,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from upq_jax.checkpoint import load_params, save_params
+from upq_jax.checkpoint import load_params, save_params, to_float16, to_float32
 from upq_jax.data.replay_record import ReplayRecord, load_record
 from upq_jax.envs import ENV_NAMES, env_dims, parse_task
 from upq_jax.networks import AgentSpec
@@ -132,14 +132,12 @@ def save_policy(
             f" {(obs_dim, action_dim)}"
         )
     meta = dict(meta or {})
-    params = jax.tree.map(lambda x: np.asarray(x, np.float32), params)
+    params = to_float32(params)
     _check_shapes(spec, params, (), where)
     for key in ("env_steps", "eval_return"):
         if key not in meta:
             raise ValueError(f"{where}: {level} meta needs {key!r}")
-    half = jax.tree.map(lambda x: x.astype(np.float16), params)
-    if not all(np.isfinite(x).all() for x in jax.tree.leaves(half)):
-        raise ValueError(f"{where}: parameters overflow float16")
+    half = to_float16(params, where)
     meta.update(
         env=env_name,
         level=level,
@@ -194,7 +192,7 @@ def load_policy(env: str, level: str, directory: str | os.PathLike | None = None
         raise ValueError(f"{where}: meta lacks {e.args[0]!r}") from None
     if (spec.obs_dim, spec.action_dim) != env_dims(env_name):
         raise ValueError(f"{where}: dims {(spec.obs_dim, spec.action_dim)} do not match {env_name}")
-    params = jax.tree.map(lambda x: np.asarray(x, np.float32), params)
+    params = to_float32(params)
     _check_shapes(spec, params, (), where)
     return spec, params, {**meta, "path": where, "sha256": file_sha256(path)}
 

@@ -2,8 +2,8 @@
 
 Shipped ensembles live in ``upq_jax/assets/ensembles/<task>.msgpack`` (package data), or in
 ``$UPQ_JAX_ENSEMBLE_DIR`` when set. Each file is what the pretraining stage writes
-(`upq_jax.training.pretrain.save_ensemble`, possibly without its target critics:
-`pretrain.drop_target_critics`).
+(`upq_jax.training.pretrain.save_ensemble`), possibly without its target critics and in float16
+(`pretrain.drop_target_critics`; the shipped ones are both, written by `upq_jax.pipeline.publish`).
 """
 
 from __future__ import annotations

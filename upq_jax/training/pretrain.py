@@ -8,6 +8,7 @@ what fine-tuning loads: stacked member parameters ``[N, ...]``.
 from __future__ import annotations
 
 import functools
+import hashlib
 from pathlib import Path
 
 import jax
@@ -16,7 +17,7 @@ import jax.numpy as jnp
 from upq_jax import pytree
 from upq_jax.agents import cql
 from upq_jax.agents.ensemble import deterministic_ensemble_action
-from upq_jax.checkpoint import load_params, save_params
+from upq_jax.checkpoint import load_params, save_params, to_float16, to_float32
 from upq_jax.data.dataset import Dataset, sample
 from upq_jax.networks import AgentSpec
 from upq_jax.training.evaluate import rollout_returns
@@ -95,6 +96,7 @@ def load_ensemble(path: str | Path) -> tuple[AgentSpec, dict, dict]:
     """(spec, stacked params {actor, critic, target_critic, log_alpha}, metadata). A file
     written by `drop_target_critics` gives copies of its critics as the target critics."""
     params, meta = load_params(path)
+    params = to_float32(params)  # a float16 copy (`drop_target_critics(half=True)`) fine-tunes in float32
     missing = {"actor", "critic", "log_alpha"} - set(params)
     if missing:
         raise ValueError(f"{path}: not a pretrained ensemble (missing {sorted(missing)})")
@@ -104,11 +106,17 @@ def load_ensemble(path: str | Path) -> tuple[AgentSpec, dict, dict]:
     return spec, jax.tree.map(jnp.asarray, params), meta
 
 
-def drop_target_critics(path: str | Path, out: str | Path | None = None) -> Path:
+def drop_target_critics(path: str | Path, out: str | Path | None = None, half: bool = False) -> Path:
     """Rewrite an ensemble file (in place, atomically, or to `out`) without its target critics,
     40% of it: fine-tuning starts its target critics as copies of the critics (Off2OnRL), so
-    such a file fine-tunes exactly as the full one does."""
+    such a file fine-tunes exactly as the full one does. half: store the parameters as float16
+    (half the size again; each value rounded to within 2^-11 of itself, or 2^-25 below 2^-14), as the shipped
+    ensembles are (`upq_jax.pipeline.ensembles`); the metadata keeps the source file's sha256."""
+    path = Path(path)
     params, meta = load_params(path)
     params.pop("target_critic", None)
     meta = {**meta, "target_critic": "left out (fine-tuning starts from copies of the critics)"}
+    if half:
+        params = to_float16(params, str(path))
+        meta |= {"dtype": "float16", "source_sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
     return save_params(out or path, params, meta)
