@@ -9,8 +9,9 @@ What ``dest`` gets from ``src``:
 - ``config.json``, ``dataset.json``, ``summary.json``, ``summary.md``, ``curves.png`` as they are;
 - per stage (``pretrain/``, ``finetune/``): ``stage.json``, ``done.json``, ``devices.json`` as they
   are and ``metrics.jsonl.gz``: ``metrics.jsonl`` with each number written as the shortest
-  decimal that reads back to the same float32 (the metrics are float32; nothing is lost), gzipped
-  (`upq_jax.checkpoint.read_jsonl` reads it where ``metrics.jsonl`` is asked for);
+  decimal that reads back to the same float32 (the metrics are float32, so they are kept exactly;
+  wall times keep 7 significant digits), gzipped (`upq_jax.checkpoint.read_jsonl` reads it where
+  ``metrics.jsonl`` is asked for);
 - not the checkpoints, ``pretrain/ensemble.msgpack`` or the tidy ``metrics.csv`` (table1 reads
   the same evaluations from ``finetune/metrics.jsonl.gz``).
 
