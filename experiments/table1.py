@@ -65,7 +65,7 @@ from upq_jax.paper import METHODS, method_name, paper_value
 from upq_jax.pipeline.ensembles import ensemble_dir
 from upq_jax.pipeline.folder import stage_devices
 from upq_jax.pipeline.plots import plot_figure2
-from upq_jax.pipeline.publish import publish
+from upq_jax.pipeline.publish import PublishError, publish
 from upq_jax.pipeline.report import comparable, overrides
 
 BETAS = (0.1, 0.01, 0.001, 0.0)
@@ -302,7 +302,11 @@ def run_missing(tasks: list[str], results: Path, work: Path, ensembles: Path | N
         dest = results / task
         print(f"[table1] {task}: publishing {run_dir} into {dest}" + (" (replacing it)" if dest.exists() else "")
               + (f" and its ensemble into {ensembles}" if ensembles is not None else ""), file=sys.stderr)
-        publish(run_dir, dest, ensembles, force=True)
+        try:
+            publish(run_dir, dest, ensembles, force=True)
+        except PublishError as e:
+            print(f"[table1] {task}: not published: {e}; going on", file=sys.stderr)
+            failed.append(task)
     return failed
 
 

@@ -188,6 +188,10 @@ def test_runs_only_what_is_unfinished_and_publishes_it(results, monkeypatch, tmp
     monkeypatch.setattr(table1.subprocess, "call", lambda cmd: 1)
     assert table1.run_missing(["walker2d-random"], root, work, None, "paper", 3, BETAS, []) == ["walker2d-random"]
     assert not (root / "walker2d-random").exists()
+    shutil.rmtree(root / "hopper-medium")  # finished, but nothing to ship to an ensembles folder: reported
+    assert table1.run_missing(["hopper-medium"], root, work, tmp_path / "ens", "paper", 3, BETAS, []) == [
+        "hopper-medium"]
+    assert not (root / "hopper-medium").exists()
 
 
 def test_reads_the_pipelines_own_metrics_csv_as_its_jsonl(results, tmp_path):
