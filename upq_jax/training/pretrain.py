@@ -8,7 +8,6 @@ what fine-tuning loads: stacked member parameters ``[N, ...]``.
 from __future__ import annotations
 
 import functools
-import hashlib
 from pathlib import Path
 
 import jax
@@ -19,6 +18,7 @@ from upq_jax.agents import cql
 from upq_jax.agents.ensemble import deterministic_ensemble_action
 from upq_jax.checkpoint import load_params, save_params, to_float16, to_float32
 from upq_jax.data.dataset import Dataset, sample
+from upq_jax.data.policies import file_sha256
 from upq_jax.networks import AgentSpec
 from upq_jax.training.evaluate import rollout_returns
 from upq_jax.training.sharding import shard_runs
@@ -118,5 +118,5 @@ def drop_target_critics(path: str | Path, out: str | Path | None = None, half: b
     meta = {**meta, "target_critic": "left out (fine-tuning starts from copies of the critics)"}
     if half:
         params = to_float16(params, str(path))
-        meta |= {"dtype": "float16", "source_sha256": hashlib.sha256(path.read_bytes()).hexdigest()}
+        meta |= {"dtype": "float16", "source_sha256": file_sha256(path)}
     return save_params(out or path, params, meta)
