@@ -87,9 +87,9 @@ def publish(src: str | Path, dest: str | Path, ensembles: str | Path | None = No
     ens_dest = Path(ensembles) / f"{task}.msgpack" if ensembles is not None else None
     if ens_dest is not None and not ens_src.is_file():
         raise PublishError(f"{src}: no pretrain/ensemble.msgpack to ship (publish without an ensembles folder)")
-    taken = [p for p in (dest, ens_dest) if p is not None and p.exists() and p.resolve() != src.resolve()]
     if dest.resolve() == src.resolve():
         raise PublishError(f"{dest}: the destination is the source folder; publish into another folder")
+    taken = [p for p in (dest, ens_dest) if p is not None and p.exists()]
     if taken and not force:
         raise PublishError(f"{', '.join(map(str, taken))} exists already; pass force to replace it")
 
