@@ -11,7 +11,7 @@ import pytest
 from cli_runs import run, write_random_hopper
 from scripts import load_script
 
-from upq_jax.checkpoint import read_jsonl
+from upq_jax.checkpoint import load_params, read_jsonl, save_params
 from upq_jax.pipeline.ensembles import ENV_VAR
 from upq_jax.pipeline.publish import PublishError, packed_metrics, publish
 from upq_jax.tracking import stage_rows
@@ -99,6 +99,25 @@ def test_refuses_unfinished_or_taken_folders(tmp_path):
         publish(src, tmp_path / "other")
     with pytest.raises(PublishError, match="not a results folder"):
         publish(tmp_path / "nothing", tmp_path / "other")
+
+
+def test_an_ensemble_that_cannot_ship_leaves_the_published_folder_and_ensemble_as_they_were(tmp_path):
+    src, pub, ens = _folder(tmp_path / "run"), tmp_path / "pub", tmp_path / "ens"
+    params = {"actor": {"w": np.full((2, 3), 0.5, np.float32)}, "critic": {"w": np.ones(3, np.float32)},
+              "target_critic": {"w": np.ones(3, np.float32)}}
+    save_params(src / "pretrain" / "ensemble.msgpack", params, {"task": "hopper-medium"})
+    written = publish(src, pub, ensembles=ens)
+    shipped, meta = load_params(ens / "hopper-medium.msgpack")
+    assert ens / "hopper-medium.msgpack" in written and "target_critic" not in shipped
+    assert shipped["actor"]["w"].dtype == np.float16 and meta["dtype"] == "float16"
+    before = {p: p.read_bytes() for p in [*pub.rglob("*"), *ens.rglob("*")] if p.is_file()}
+    params["critic"]["w"][0] = 1e6  # beyond float16
+    save_params(src / "pretrain" / "ensemble.msgpack", params, {"task": "hopper-medium"})
+    (src / "config.json").write_text(json.dumps({"task": "hopper-medium", "preset": "changed"}))
+    with pytest.raises(ValueError, match="parameters overflow float16"):
+        publish(src, pub, ensembles=ens, force=True)
+    assert {p: p.read_bytes() for p in [*pub.rglob("*"), *ens.rglob("*")] if p.is_file()} == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ens", "pub", "run"]  # nothing left half-written
 
 
 @pytest.mark.slow  # a whole (small) run through the CLI, then fine-tuning from its shipped ensemble

@@ -22,8 +22,9 @@ within 2^-11 of each value (2^-25 below 2^-14), so it is not bit-identical to th
 folder; its metadata keeps the float32 file's sha256.
 
 Only finished stages are published (a stage folder without ``done.json`` is an error), and an
-existing ``dest`` or ensemble file is replaced only with ``force``; ``dest`` is written beside
-itself and renamed into place, so an interrupted publish leaves the old one.
+existing ``dest`` or ensemble file is replaced only with ``force``. Both are written beside
+themselves and renamed into place one after the other, the ensemble last, so an interrupted
+publish leaves the old ones (or, between the two renames, the new folder beside the old ensemble).
 """
 
 from __future__ import annotations
@@ -96,6 +97,8 @@ def publish(src: str | Path, dest: str | Path, ensembles: str | Path | None = No
     new = dest.with_name(dest.name + ".publishing")
     shutil.rmtree(new, ignore_errors=True)
     written = []
+    if ens_dest is not None:  # first, so that a source ensemble that cannot be read leaves dest as it was
+        ens_new = drop_target_critics(ens_src, ens_dest.with_name(ens_dest.name + ".publishing"), half=True)
     for name in FILES:
         if (src / name).is_file():
             written.append(write_atomic(new / name, (src / name).read_bytes()))
@@ -112,5 +115,5 @@ def publish(src: str | Path, dest: str | Path, ensembles: str | Path | None = No
     shutil.rmtree(old, ignore_errors=True)
     written = [dest / p.relative_to(new) for p in written]
     if ens_dest is not None:
-        written.append(drop_target_critics(ens_src, ens_dest, half=True))  # written atomically
+        written.append(ens_new.replace(ens_dest))
     return written
