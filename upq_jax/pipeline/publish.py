@@ -73,6 +73,21 @@ def task_of(src: Path) -> str:
     return json.loads(cfg.read_text())["task"]
 
 
+def _write_folder(src: Path, new: Path, stages: list[str]) -> list[Path]:
+    """The published files of `src` (`FILES`, each stage's `STAGE_FILES` and packed metrics) in `new`."""
+    written = []
+    for name in FILES:
+        if (src / name).is_file():
+            written.append(write_atomic(new / name, (src / name).read_bytes()))
+    for s in stages:
+        for name in STAGE_FILES:
+            if (src / s / name).is_file():
+                written.append(write_atomic(new / s / name, (src / s / name).read_bytes()))
+        rows = read_jsonl(src / s / "metrics.jsonl")
+        written.append(write_atomic(new / s / "metrics.jsonl.gz", packed_metrics(rows)))
+    return written
+
+
 def publish(src: str | Path, dest: str | Path, ensembles: str | Path | None = None, force: bool = False) -> list[Path]:
     """Write the shareable form of the results folder `src` to `dest` and, with `ensembles`, its
     float16 ensemble to ``<ensembles>/<task>.msgpack``. Returns the paths written."""
@@ -96,24 +111,22 @@ def publish(src: str | Path, dest: str | Path, ensembles: str | Path | None = No
 
     new = dest.with_name(dest.name + ".publishing")
     shutil.rmtree(new, ignore_errors=True)
-    written = []
-    if ens_dest is not None:  # first, so that a source ensemble that cannot be read leaves dest as it was
-        ens_new = drop_target_critics(ens_src, ens_dest.with_name(ens_dest.name + ".publishing"), half=True)
-    for name in FILES:
-        if (src / name).is_file():
-            written.append(write_atomic(new / name, (src / name).read_bytes()))
-    for s in stages:
-        for name in STAGE_FILES:
-            if (src / s / name).is_file():
-                written.append(write_atomic(new / s / name, (src / s / name).read_bytes()))
-        rows = read_jsonl(src / s / "metrics.jsonl")
-        written.append(write_atomic(new / s / "metrics.jsonl.gz", packed_metrics(rows)))
+    # the ensemble first, so that one that cannot ship (unreadable, beyond float16) leaves dest as it was
+    ens_new = (drop_target_critics(ens_src, ens_dest.with_name(ens_dest.name + ".publishing"), half=True)
+               if ens_dest is not None else None)
+    try:
+        written = _write_folder(src, new, stages)
+    except BaseException:
+        shutil.rmtree(new, ignore_errors=True)
+        if ens_new is not None:
+            ens_new.unlink(missing_ok=True)
+        raise
     old = dest.with_name(dest.name + ".replaced")
     if dest.exists():
         dest.rename(old)
     new.rename(dest)
     shutil.rmtree(old, ignore_errors=True)
     written = [dest / p.relative_to(new) for p in written]
-    if ens_dest is not None:
+    if ens_new is not None:
         written.append(ens_new.replace(ens_dest))
     return written
