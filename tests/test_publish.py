@@ -121,7 +121,7 @@ def test_an_ensemble_that_cannot_ship_leaves_the_published_folder_and_ensemble_a
     save_params(src / "pretrain" / "ensemble.msgpack", params, {"task": "hopper-medium"})
     with open(src / "finetune" / "metrics.jsonl", "a") as f:
         f.write('{"epoch": 3, "ret\n')
-    with pytest.raises(json.JSONDecodeError):
+    with pytest.raises(ValueError, match=r"finetune/metrics.jsonl, line 4: not a JSON row \(Unterminated string"):
         publish(src, pub, ensembles=ens, force=True)
     assert {p: p.read_bytes() for p in [*pub.rglob("*"), *ens.rglob("*")] if p.is_file()} == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ens", "pub", "run"]  # nothing left half-written

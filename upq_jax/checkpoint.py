@@ -181,7 +181,8 @@ class MetricsFile:
 
 def read_jsonl(path: str | os.PathLike) -> list[dict]:
     """The rows of a JSON-lines file, or of its gzipped copy ``<path>.gz`` where only that exists
-    (a published results folder's: `upq_jax.pipeline.publish`); [] where neither does."""
+    (a published results folder's: `upq_jax.pipeline.publish`); [] where neither does. A line that
+    is not JSON is a one-line error naming the file and the line."""
     path = Path(path)
     packed = path.with_name(path.name + ".gz")
     if path.exists():
@@ -190,7 +191,14 @@ def read_jsonl(path: str | os.PathLike) -> list[dict]:
         text = gzip.decompress(packed.read_bytes()).decode()
     else:
         return []
-    return [json.loads(line) for line in text.splitlines() if line.strip()]
+    rows = []
+    for i, line in enumerate(text.splitlines(), 1):
+        if line.strip():
+            try:
+                rows.append(json.loads(line))
+            except json.JSONDecodeError as e:
+                raise ValueError(f"{path}, line {i}: not a JSON row ({e.msg}); mend or remove that line") from None
+    return rows
 
 
 def to_float16(params, where: str):
