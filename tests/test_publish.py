@@ -101,7 +101,7 @@ def test_refuses_unfinished_or_taken_folders(tmp_path):
         publish(tmp_path / "nothing", tmp_path / "other")
 
 
-def test_an_ensemble_that_cannot_ship_leaves_the_published_folder_and_ensemble_as_they_were(tmp_path):
+def test_a_publish_that_fails_leaves_the_published_folder_and_ensemble_as_they_were(tmp_path):
     src, pub, ens = _folder(tmp_path / "run"), tmp_path / "pub", tmp_path / "ens"
     params = {"actor": {"w": np.full((2, 3), 0.5, np.float32)}, "critic": {"w": np.ones(3, np.float32)},
               "target_critic": {"w": np.ones(3, np.float32)}}
@@ -114,14 +114,14 @@ def test_an_ensemble_that_cannot_ship_leaves_the_published_folder_and_ensemble_a
     params["critic"]["w"][0] = 1e6  # beyond float16
     save_params(src / "pretrain" / "ensemble.msgpack", params, {"task": "hopper-medium"})
     (src / "config.json").write_text(json.dumps({"task": "hopper-medium", "preset": "changed"}))
-    with pytest.raises(ValueError, match="parameters overflow float16"):
+    with pytest.raises(PublishError, match="parameters overflow float16"):
         publish(src, pub, ensembles=ens, force=True)
     assert {p: p.read_bytes() for p in [*pub.rglob("*"), *ens.rglob("*")] if p.is_file()} == before
     params["critic"]["w"][0] = 2.0  # an ensemble that ships, beside metrics that cannot be read
     save_params(src / "pretrain" / "ensemble.msgpack", params, {"task": "hopper-medium"})
     with open(src / "finetune" / "metrics.jsonl", "a") as f:
         f.write('{"epoch": 3, "ret\n')
-    with pytest.raises(ValueError, match=r"finetune/metrics.jsonl, line 4: not a JSON row \(Unterminated string"):
+    with pytest.raises(PublishError, match=r"finetune/metrics.jsonl, line 4: not a JSON row \(Unterminated string"):
         publish(src, pub, ensembles=ens, force=True)
     assert {p: p.read_bytes() for p in [*pub.rglob("*"), *ens.rglob("*")] if p.is_file()} == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["ens", "pub", "run"]  # nothing left half-written

@@ -45,7 +45,7 @@ STAGE_FILES = ("stage.json", "done.json", "devices.json")
 
 
 class PublishError(ValueError):
-    """The source folder is not a finished run, or the destination is taken."""
+    """The source folder is not a finished run or cannot be read, or the destination is taken."""
 
 
 def _float32_short(x):
@@ -111,15 +111,17 @@ def publish(src: str | Path, dest: str | Path, ensembles: str | Path | None = No
 
     new = dest.with_name(dest.name + ".publishing")
     shutil.rmtree(new, ignore_errors=True)
-    # the ensemble first, so that one that cannot ship (unreadable, beyond float16) leaves dest as it was
-    ens_new = (drop_target_critics(ens_src, ens_dest.with_name(ens_dest.name + ".publishing"), half=True)
-               if ens_dest is not None else None)
+    ens_new = None
     try:
+        if ens_dest is not None:  # first, so that an ensemble that cannot ship leaves dest as it was
+            ens_new = drop_target_critics(ens_src, ens_dest.with_name(ens_dest.name + ".publishing"), half=True)
         written = _write_folder(src, new, stages)
-    except BaseException:
+    except BaseException as e:
         shutil.rmtree(new, ignore_errors=True)
         if ens_new is not None:
             ens_new.unlink(missing_ok=True)
+        if isinstance(e, ValueError):  # an unreadable ensemble or metrics file, an ensemble beyond float16
+            raise PublishError(str(e)) from None
         raise
     old = dest.with_name(dest.name + ".replaced")
     if dest.exists():
