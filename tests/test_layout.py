@@ -13,6 +13,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).parents[1] / "upq_jax"
 
 FLOORS = [  # (module prefix, floor); the longest matching prefix wins
@@ -117,3 +119,23 @@ def test_import_changes_no_jax_setting():
             "assert before == after, (before, after); print('ok')")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT.parent)
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+
+
+TREE_LIMIT = 40 * 2**20
+"""the tracked tree's ceiling in bytes (the 12 Table 1 rows fill most of it: experiments/results/README.md)"""
+
+
+def tracked_bytes(repo: Path) -> int | None:
+    """The summed size of the files git tracks in `repo` (None where it is not a git checkout)."""
+    try:
+        out = subprocess.run(["git", "ls-files", "-z"], capture_output=True, cwd=repo, check=True).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return sum((repo / name).stat().st_size for name in out.decode().split("\0") if name and (repo / name).is_file())
+
+
+def test_the_tracked_tree_stays_under_its_ceiling():
+    size = tracked_bytes(ROOT.parent)
+    if size is None:
+        pytest.skip("not a git checkout")
+    assert size < TREE_LIMIT, f"the tracked tree is {size / 2**20:.1f} MB, over its {TREE_LIMIT / 2**20:.0f} MB ceiling"

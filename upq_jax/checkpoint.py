@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
+from flax import serialization
 
 
 def _is_key(x) -> bool:
@@ -216,16 +217,12 @@ def to_float32(params):
 
 def save_params(path: str | os.PathLike, params, meta: dict[str, Any]) -> Path:
     """One self-describing msgpack file: parameters (a nested dict of arrays) and JSON metadata."""
-    from flax import serialization
-
     tree = {"meta": json.dumps(meta, default=_jsonable), "params": jax.tree.map(np.asarray, params)}
     return write_atomic(path, serialization.msgpack_serialize(tree))
 
 
 def load_params(path: str | os.PathLike) -> tuple[dict, dict[str, Any]]:
     """Inverse of `save_params`: (params as numpy arrays, metadata). One-line error if unreadable."""
-    from flax import serialization
-
     path = Path(path)
     try:
         tree = serialization.msgpack_restore(path.read_bytes())
