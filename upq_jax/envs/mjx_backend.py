@@ -132,12 +132,13 @@ class MjxBackend:
         reward [B], terminated [B], qpos, qvel of the returned data after the auto-reset).
         `active` is accepted for `Env.step`'s held envs, which `Env` restores: a vmapped step
         costs the same for every env, so none is skipped here."""
-        new, reward, terminated = self._physics_step(data, action)
+        new, reward, terminated = self.physics_step(data, action)
         restarted = self.reset_where(terminated | truncate, new, qpos0, qvel0)
         return restarted, new.qpos, new.qvel, reward, terminated, restarted.qpos, restarted.qvel
 
-    def _physics_step(self, data: mjx.Data, action):
-        """action [B, A] -> (data after frame_skip steps, reward [B], terminated [B])."""
+    def physics_step(self, data: mjx.Data, action):
+        """action [B, A] -> (data after frame_skip steps, reward [B], terminated [B]), without the
+        auto-reset of `step` (`upq_jax.envs.brax_env` steps through it)."""
         model, n = self.model, self.spec.frame_skip
 
         def one(d, a):
