@@ -57,7 +57,7 @@ class BraxEnv(_BraxEnv):
     def step(self, state: State, action: jax.Array) -> State:
         """action [action_dim] in [-1, 1] -> the next state; done = 1 where the env became unhealthy."""
         new, reward, terminated = self._env.impl.physics_step(_one(state.pipeline_state),
-                                                               jnp.asarray(action, jnp.float32)[None])
+                                                              jnp.asarray(action, jnp.float32)[None])
         new = _first(new)
         return state.replace(pipeline_state=new, obs=self._env.spec.obs(new.qpos, new.qvel),
                              reward=reward[0].astype(state.reward.dtype), done=terminated[0].astype(state.done.dtype))
