@@ -127,6 +127,10 @@ MUTANTS = [
     M("tanh-log-det-sign", "sign", "distributions.py", "return gaussian_log_prob(u, mu, std) - tanh_log_det(u)",
       "return gaussian_log_prob(u, mu, std) + tanh_log_det(u)",
       ("test_ensemble.py::test_tanh_gaussian_log_prob_is_change_of_variables",)),
+    M("bfloat16-result-rounded", "constant", "networks.py",
+      "dimension_numbers,\n" + " " * 39 + "preferred_element_type=jnp.float32)",
+      "dimension_numbers,\n" + " " * 39 + "preferred_element_type=jnp.bfloat16)",
+      ("test_precision.py::test_bfloat16_rounds_the_matmul_operands_and_keeps_float32_elsewhere",)),
     # ---- replay/density.py
     M("priority-temperature-inverted", "constant", "replay/density.py", "inv_t = 1.0 / hparams.temperature",
       "inv_t = hparams.temperature", DENS),
