@@ -131,6 +131,9 @@ MUTANTS = [
       "dimension_numbers,\n" + " " * 39 + "preferred_element_type=jnp.float32)",
       "dimension_numbers,\n" + " " * 39 + "preferred_element_type=jnp.bfloat16)",
       ("test_precision.py::test_bfloat16_rounds_the_matmul_operands_and_keeps_float32_elsewhere",)),
+    M("bfloat16-activations-in-float32", "constant", "networks.py",
+      "(jnp.bfloat16, jax.lax.dot_general) if bf16_activations", "(None, jax.lax.dot_general) if bf16_activations",
+      ("test_precision.py::test_bfloat16_activations_keep_the_hidden_layers_in_bfloat16_and_the_output_in_float32",)),
     # ---- replay/density.py
     M("priority-temperature-inverted", "constant", "replay/density.py", "inv_t = 1.0 / hparams.temperature",
       "inv_t = hparams.temperature", DENS),

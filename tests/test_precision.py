@@ -1,6 +1,10 @@
 """The networks' matmul precisions (`upq_jax.networks`): the same parameters in every mode, float32
 against the float64 numpy reference, bfloat16 against one whose matmul operands are rounded to
-bfloat16 (products and sums exact, as float32 accumulation of bfloat16 products nearly is)."""
+bfloat16 (products and sums exact, as float32 accumulation of bfloat16 products nearly is), and
+bfloat16-activations by the dtypes of its program's matmuls and against the reference to
+bfloat16's rounding."""
+
+import re
 
 import jax
 import jax.numpy as jnp
@@ -86,8 +90,43 @@ def test_bfloat16_rounds_the_matmul_operands_and_keeps_float32_elsewhere():
     assert all(g.dtype == jnp.float32 for g in jax.tree.leaves(grads))
 
 
+def _matmul_dtypes(fn, *args):
+    """(lhs, rhs, result) element types of every dot_general in fn's lowered program, in order."""
+    text = jax.jit(fn).lower(*args).as_text()
+    t = r"tensor<(?:[0-9?]+x)*(\w+)>"  # the element type of a tensor<2x8x16xbf16>
+    pattern = rf"stablehlo\.dot_general.*?:\s*\({t}, {t}\) -> {t}"
+    return re.findall(pattern, text)
+
+
+def test_bfloat16_activations_keep_the_hidden_layers_in_bfloat16_and_the_output_in_float32():
+    spec = AgentSpec(OBS, ACT, HIDDEN, "bfloat16-activations")
+    actor, critic = _params(spec, 0)
+    obs, act = _inputs()
+    hidden, output = ("bf16", "bf16", "bf16"), ("bf16", "bf16", "f32")
+    expected = [hidden] * len(HIDDEN) + [output]
+    assert _matmul_dtypes(spec.actor_apply, actor, obs) == expected
+    for copy_input in (False, True):
+        assert _matmul_dtypes(lambda c, o, a: spec.critic_apply(c, o, a, copy_input), critic, obs, act) == expected
+    assert _matmul_dtypes(AgentSpec(OBS, ACT, HIDDEN, "bfloat16").actor_apply, actor, obs) == [output] * 3
+
+    mu, log_std = spec.actor_apply(actor, obs)
+    assert mu.dtype == log_std.dtype == jnp.float32
+    ref_mu, ref_ls = npref.actor(npref.f64(actor), obs)
+    scale = np.max(np.abs(ref_mu))
+    np.testing.assert_allclose(mu, ref_mu, atol=0.03 * scale)
+    assert np.max(np.abs(mu - ref_mu)) > 1e-4 * scale  # the rounding is real
+    dq = np.ones((2, ROWS))
+    ref_q, ref_grads, _ = npref.twin_q_grad(npref.f64(critic), obs, act, dq)
+    q, grads = jax.value_and_grad(lambda c: jnp.sum(spec.critic_apply(c, obs, act, copy_input=True)))(critic)
+    np.testing.assert_allclose(q, ref_q.sum(), rtol=0.03)
+    for g, ref in zip(jax.tree.leaves(grads), jax.tree.leaves(ref_grads), strict=True):
+        assert g.dtype == jnp.float32
+        np.testing.assert_allclose(g, ref, atol=0.05 * np.max(np.abs(ref)))
+
+
 def test_an_unknown_precision_is_refused_with_the_valid_ones():
-    with pytest.raises(ValueError, match="unknown matmul precision 'fp8'; valid: default, float32, bfloat16"):
+    valid = "default, float32, bfloat16, bfloat16-activations"
+    with pytest.raises(ValueError, match=f"unknown matmul precision 'fp8'; valid: {valid}$"):
         AgentSpec(OBS, ACT, HIDDEN, "fp8")
     with pytest.raises(ValueError, match="unknown matmul precision"):
         dot_general_for("tf32")

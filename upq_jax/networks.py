@@ -5,8 +5,11 @@ Parameters of an ensemble are these modules' parameters stacked on a leading mem
 
 Matmul precision (`Precision`): "default" is JAX's (TF32 on NVIDIA GPUs since Ampere, float32 on
 a CPU); "float32" asks for full float32 products; "bfloat16" multiplies bfloat16-rounded inputs
-and weights with float32 accumulation and a float32 result. Parameters, activations between
-layers, losses and optimiser states stay float32 in every mode.
+and weights with float32 accumulation and a float32 result; "bfloat16-activations" also keeps
+the hidden layers' results in bfloat16 (their matmuls accumulate in float32, their bias and relu
+run on bfloat16 values), so the passes over the activations move half the bytes, and only the
+output layer's result is float32 again. Parameters, gradients, losses and optimiser states stay
+float32 in every mode, and so do the activations in the first three.
 """
 
 from __future__ import annotations
@@ -22,15 +25,16 @@ import jax.numpy as jnp
 LOG_STD_MIN = -20.0
 LOG_STD_MAX = 2.0
 
-Precision = Literal["default", "float32", "bfloat16"]
-PRECISIONS = ("default", "float32", "bfloat16")
+Precision = Literal["default", "float32", "bfloat16", "bfloat16-activations"]
+PRECISIONS = ("default", "float32", "bfloat16", "bfloat16-activations")
 
 
 def dot_general_for(precision: Precision):
-    """The `jax.lax.dot_general` of a matmul precision (see the module docstring)."""
+    """The `jax.lax.dot_general` of a matmul precision (see the module docstring); in
+    "bfloat16-activations" that of its output layer, whose result is float32."""
     if precision not in PRECISIONS:
         raise ValueError(f"unknown matmul precision {precision!r}; valid: {', '.join(PRECISIONS)}")
-    if precision == "bfloat16":
+    if precision in ("bfloat16", "bfloat16-activations"):
         def bf16(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
             return jax.lax.dot_general(lhs.astype(jnp.bfloat16), rhs.astype(jnp.bfloat16), dimension_numbers,
                                        preferred_element_type=jnp.float32)
@@ -70,11 +74,13 @@ class BiasInMatmulDense(nn.Module):
     features: int
     kernel_init: nn.initializers.Initializer = _hidden_init
     dot_general: object = jax.lax.dot_general
+    dtype: object = None  # as nn.Dense's: the computation's dtype (None: the inputs' and parameters')
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         kernel = self.param("kernel", self.kernel_init, (x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
+        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
         ones = jnp.ones(x.shape[:-1] + (1,), x.dtype)
         lhs, rhs = jnp.concatenate([x, ones], axis=-1), jnp.concatenate([kernel, bias[None]], axis=0)
         return self.dot_general(lhs, rhs, (((lhs.ndim - 1,), (0,)), ((), ())))
@@ -95,9 +101,14 @@ class MLP(nn.Module):
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         dot = dot_general_for(self.precision)
+        # "bfloat16-activations": bfloat16 hidden layers (the plain dot of bfloat16 operands
+        # accumulates in float32 and returns bfloat16), the output layer as in "bfloat16"
+        bf16_activations = self.precision == "bfloat16-activations"
+        hidden_dtype, hidden_dot = (jnp.bfloat16, jax.lax.dot_general) if bf16_activations else (None, dot)
         for i, width in enumerate(self.hidden):
             dense = BiasInMatmulDense if (i == 0 and self.bias_in_matmul) else nn.Dense
-            x = nn.relu(dense(width, kernel_init=_hidden_init, name=f"Dense_{i}", dot_general=dot)(x))
+            x = nn.relu(dense(width, kernel_init=_hidden_init, name=f"Dense_{i}", dot_general=hidden_dot,
+                              dtype=hidden_dtype)(x))
         init = _uniform(self.out_init_scale)
         return nn.Dense(self.out_dim, kernel_init=init, bias_init=init, name=f"Dense_{len(self.hidden)}",
                         dot_general=dot)(x)
