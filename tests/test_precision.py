@@ -111,7 +111,7 @@ def test_bfloat16_activations_keep_the_hidden_layers_in_bfloat16_and_the_output_
 
     mu, log_std = spec.actor_apply(actor, obs)
     assert mu.dtype == log_std.dtype == jnp.float32
-    ref_mu, ref_ls = npref.actor(npref.f64(actor), obs)
+    ref_mu = npref.actor(npref.f64(actor), obs)[0]
     scale = np.max(np.abs(ref_mu))
     np.testing.assert_allclose(mu, ref_mu, atol=0.03 * scale)
     assert np.max(np.abs(mu - ref_mu)) > 1e-4 * scale  # the rounding is real
