@@ -61,9 +61,9 @@ def _tree_of(names, grads):
     return {n: {"kernel": dw, "bias": db} for n, (dw, db) in zip(names, grads, strict=True)}
 
 
-def actor(params, obs):
-    """flax Actor params -> (mu, log_std) in numpy."""
-    out = mlp(_dense_layers(params["MLP_0"]), np.asarray(obs, np.float64))
+def actor(params, obs, mlp_fn=mlp):
+    """flax Actor params -> (mu, log_std) in numpy (`mlp_fn(layers, x)`: the torso, `mlp` by default)."""
+    out = mlp_fn(_dense_layers(params["MLP_0"]), np.asarray(obs, np.float64))
     a = out.shape[-1] // 2
     return out[..., :a], np.clip(out[..., a:], LOG_STD_MIN, LOG_STD_MAX)
 
@@ -82,11 +82,11 @@ def actor_grad(params, obs, d_mu_fn):
     return mu, log_std, {"MLP_0": _tree_of(_layer_names(params["MLP_0"]), grads)}
 
 
-def twin_q(params, obs, act):
-    """flax TwinCritic params -> q [2, B] in numpy."""
+def twin_q(params, obs, act, mlp_fn=mlp):
+    """flax TwinCritic params -> q [2, B] in numpy (`mlp_fn(layers, x)`: each head, `mlp` by default)."""
     layers = _dense_layers(params["VmapMLP_0"])
     x = np.concatenate([np.asarray(obs, np.float64), np.asarray(act, np.float64)], -1)
-    return np.stack([mlp([(w[h], b[h]) for w, b in layers], x)[..., 0] for h in range(2)])
+    return np.stack([mlp_fn([(w[h], b[h]) for w, b in layers], x)[..., 0] for h in range(2)])
 
 
 def twin_q_grad(params, obs, act, dq):

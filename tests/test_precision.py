@@ -5,6 +5,7 @@ bfloat16-activations by the dtypes of its program's matmuls and against the refe
 bfloat16's rounding."""
 
 import re
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -75,16 +76,14 @@ def test_bfloat16_rounds_the_matmul_operands_and_keeps_float32_elsewhere():
     obs, act = _inputs()
     mu, log_std = spec.actor_apply(actor, obs)
     assert mu.dtype == log_std.dtype == jnp.float32
-    layers = npref._dense_layers(npref.f64(actor)["MLP_0"])
-    out = _mlp_bf16(layers, np.asarray(obs, np.float64))
-    np.testing.assert_allclose(mu, out[:, :ACT], rtol=1e-5, atol=1e-5)
+    ref_mu, ref_ls = npref.actor(npref.f64(actor), obs, mlp_fn=_mlp_bf16)
+    np.testing.assert_allclose(mu, ref_mu, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(log_std, ref_ls, rtol=1e-5, atol=1e-5)
     assert np.max(np.abs(mu - npref.actor(npref.f64(actor), obs)[0])) > 1e-3  # rounding is real
-    x = np.concatenate([np.asarray(obs, np.float64), np.asarray(act, np.float64)], -1)
-    heads = npref._dense_layers(npref.f64(critic)["VmapMLP_0"])
     for copy_input in (False, True):
         q = spec.critic_apply(critic, obs, act, copy_input=copy_input)
         assert q.dtype == jnp.float32
-        ref = np.stack([_mlp_bf16([(w[h], b[h]) for w, b in heads], x, copy_input)[:, 0] for h in range(2)])
+        ref = npref.twin_q(npref.f64(critic), obs, act, mlp_fn=partial(_mlp_bf16, bias_in_matmul_first=copy_input))
         np.testing.assert_allclose(q, ref, rtol=1e-5, atol=1e-5)
     grads = jax.grad(lambda c: jnp.sum(spec.critic_apply(c, obs, act)))(critic)
     assert all(g.dtype == jnp.float32 for g in jax.tree.leaves(grads))
