@@ -82,3 +82,14 @@ def test_a_paper_precision_learning_record_gives_the_cql_figure_of_the_default_p
 def test_the_committed_summary_is_what_the_committed_records_give():
     d = ROOT / "experiments" / "results" / "benchmarks"
     assert json.loads((d / "summary.json").read_text()) == summary.summarise(d)
+
+
+def test_the_readmes_speed_figures_are_the_committed_summarys():
+    s = json.loads((ROOT / "experiments" / "results" / "benchmarks" / "summary.json").read_text())
+    text = (ROOT / "README.md").read_text().split("## Speed on one GPU", 1)[1].split("\n## ", 1)[0]
+    flat = " ".join(text.split())
+    assert f"on an {s['device']} " in flat or f"on a {s['device']} " in flat
+    assert f"1M updates {s['cql_4x1M_min']:.1f} min" in flat
+    assert f"200 epochs {s['finetune_16x200_min']:.1f} min, {s['finetune_16_over_1']:.1f}x one run" in flat
+    if s["row_end_to_end_min"] is not None:
+        assert f"{s['row_end_to_end_min']:.1f} min" in flat
