@@ -90,6 +90,7 @@ def test_the_readmes_speed_figures_are_the_committed_summarys():
     flat = " ".join(text.split())
     assert f"on an {s['device']} " in flat or f"on a {s['device']} " in flat
     assert f"1M updates {s['cql_4x1M_min']:.1f} min" in flat
-    assert f"200 epochs {s['finetune_16x200_min']:.1f} min, each epoch {s['finetune_16_over_1']:.1f}x a one-run epoch" in flat
+    sweep, ratio = s["finetune_16x200_min"], s["finetune_16_over_1"]
+    assert f"200 epochs {sweep:.1f} min, each epoch {ratio:.1f}x a one-run epoch" in flat
     if s["row_end_to_end_min"] is not None:
         assert f"{s['row_end_to_end_min']:.1f} min" in flat
