@@ -65,6 +65,22 @@ def test_a_full_size_gpu_precision_ab_and_a_paper_row_take_over(tmp_path):
     assert s["device"] == "GPU-B"
 
 
+def test_precision_ab_measurements_give_the_newest_full_size_gpu_figures(tmp_path):
+    def measurement(date, cql_min, sweep_min, **kw):
+        rows = [{"stage": "cql", "precision": p, "agents": 4, "minutes_4x1M": m, "seconds_per_epoch": 0.0}
+                for p, m in (("default", cql_min), ("bfloat16-activations", 1.0))]
+        rows += [{"stage": "finetune", "precision": "default", "runs": r, "seconds_per_epoch": e,
+                  "minutes_200_epochs": m, "eval_episodes": 5} for r, e, m in ((1, 1.0, 3.0), (16, 2.5, sweep_min))]
+        return {"date": date, "commit": "c" + date, **GPU, "small": False, "rows": rows, **kw}
+
+    newest_cpu = measurement("d9", 50.0, 90.0, platform="cpu")
+    _write(tmp_path, "precision_ab.json", {"measurements": [measurement("d4", 9.0, 9.5), measurement("d5", 8.5, 9.0),
+                                                            newest_cpu]})
+    s = summary.summarise(tmp_path)
+    assert (s["cql_4x1M_min"], s["finetune_16x200_min"], s["finetune_16_over_1"]) == (8.5, 9.0, 2.5)
+    assert "precision_ab.json (d5, cd5)" in s["finetune_16x200_min_source"]
+
+
 def test_a_paper_precision_learning_record_gives_the_cql_figure_of_the_default_precision(tmp_path):
     _old_records(tmp_path)
     runs = [{"precision": p, "agents": 4, "minutes_4x1M": m} for p, m in (("default", 11.5), ("bfloat16", 7.0))]
@@ -77,6 +93,12 @@ def test_a_paper_precision_learning_record_gives_the_cql_figure_of_the_default_p
     s = summary.summarise(tmp_path)
     assert s["cql_4x1M_min"] == 11.5 and "precision_learning.json (d3, c3)" in s["cql_4x1M_min_source"]
     assert s["finetune_16x200_min"] == 10.0  # the fine-tuning figures stay finetune.json's
+    # fine-tuning options passed on to `pretrain` leave its run the paper's; any other does not
+    finetune_only = ["--finetune.seeds", "4", "--finetune.betas", "0.1", "0", "--no-progress"]
+    _write(tmp_path, "precision_learning.json", {**head, "preset": "paper", "extra_args": finetune_only})
+    assert summary.summarise(tmp_path)["cql_4x1M_min"] == 11.5
+    _write(tmp_path, "precision_learning.json", {**head, "preset": "paper", "extra_args": finetune_only + ["1"]})
+    assert summary.summarise(tmp_path)["cql_4x1M_min"] == 10.0
 
 
 def test_the_committed_summary_is_what_the_committed_records_give():

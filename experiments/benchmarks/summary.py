@@ -8,8 +8,8 @@ measures yet is null, with its source null.
 
 - `cql_4x1M_min`: CQL pretraining of 4 vmapped agents for 1M updates each, at the default
   precision (`PretrainConfig.precision`): precision_learning.json's whole paper-setting run of
-  that precision (evaluations and checkpoints included), else precision_ab.json's CQL row, else
-  pretrain.json's current code.
+  that precision (evaluations and checkpoints included; other arguments only fine-tuning's), else
+  precision_ab.json's CQL row, else pretrain.json's current code.
 - `finetune_16x200_min`: 16 vmapped fine-tuning runs for 200 epochs (the first trains 10x
   longer where the record times it): precision_ab.json's 16-run row (5 evaluation episodes per
   epoch), else finetune.json's 16-run sweep (10 episodes per epoch, 200 equal epochs).
@@ -38,31 +38,48 @@ def _load(d: Path, name: str):
     return json.loads(path.read_text()) if path.exists() else None
 
 
-def _from_precision_ab(rec: dict) -> dict:
-    """Figures of a precision_ab.json (its default-precision rows), if it ran at full size on a GPU."""
-    if rec is None or rec.get("small") or rec.get("platform") != "gpu":
-        return {}
-    default = {"cql": PretrainConfig().precision, "finetune": FinetuneConfig().precision}
-    rows = {(r["stage"], r.get("agents", r.get("runs"))): r for r in rec["rows"]
-            if r["precision"] == default[r["stage"]]}
-    src = f"precision_ab.json ({rec['date']}, {rec['commit']})"
+def _from_precision_ab(rec: dict | None) -> dict:
+    """Figures of a precision_ab.json (the default-precision rows of its newest full-size GPU
+    measurement that has them; the file is one record, or several as "measurements", oldest first)."""
     out = {}
-    if ("cql", 4) in rows:
-        out["cql_4x1M_min"] = (rows[("cql", 4)]["minutes_4x1M"], f"{src}: cql, 4 agents, default precision",
-                               rec["device"])
-    if ("finetune", 16) in rows and ("finetune", 1) in rows:
-        sweep = rows[("finetune", 16)]
-        out["finetune_16x200_min"] = (sweep["minutes_200_epochs"],
-                                      f"{src}: finetune, 16 runs, {sweep['eval_episodes']} evaluation episodes",
-                                      rec["device"])
-        out["finetune_16_over_1"] = (sweep["seconds_per_epoch"] / rows[("finetune", 1)]["seconds_per_epoch"],
-                                     f"{src}: finetune, 16 runs over 1 run", rec["device"])
+    default = {"cql": PretrainConfig().precision, "finetune": FinetuneConfig().precision}
+    for m in reversed((rec or {}).get("measurements", [rec] if rec else [])):
+        if m.get("small") or m.get("platform") != "gpu":
+            continue
+        rows = {(r["stage"], r.get("agents", r.get("runs"))): r for r in m["rows"]
+                if r["precision"] == default[r["stage"]]}
+        src = f"precision_ab.json ({m['date']}, {m['commit']})"
+        if ("cql", 4) in rows and "cql_4x1M_min" not in out:
+            out["cql_4x1M_min"] = (rows[("cql", 4)]["minutes_4x1M"], f"{src}: cql, 4 agents, default precision",
+                                   m["device"])
+        if ("finetune", 16) in rows and ("finetune", 1) in rows and "finetune_16x200_min" not in out:
+            sweep = rows[("finetune", 16)]
+            out["finetune_16x200_min"] = (sweep["minutes_200_epochs"],
+                                          f"{src}: finetune, 16 runs, {sweep['eval_episodes']} evaluation episodes",
+                                          m["device"])
+            out["finetune_16_over_1"] = (sweep["seconds_per_epoch"] / rows[("finetune", 1)]["seconds_per_epoch"],
+                                         f"{src}: finetune, 16 runs over 1 run", m["device"])
     return out
+
+
+def _pretraining_unchanged(extra_args: list[str]) -> bool:
+    """Whether `pretrain` arguments leave the pretraining as the preset's: only fine-tuning
+    options (``--finetune.<field> VALUE...``, recorded in the folder's config) and ``--no-progress``."""
+    finetune_option = False
+    for arg in extra_args:
+        if arg.startswith("--"):
+            finetune_option = arg.startswith("--finetune.")
+            if not finetune_option and arg != "--no-progress":
+                return False
+        elif not finetune_option:
+            return False
+    return True
 
 
 def _from_precision_learning(rec: dict | None) -> dict:
     """The CQL figure of a precision_learning.json: its paper-setting run at the default precision."""
-    if rec is None or rec.get("platform") != "gpu" or rec.get("preset") != "paper" or rec.get("extra_args"):
+    if (rec is None or rec.get("platform") != "gpu" or rec.get("preset") != "paper"
+            or not _pretraining_unchanged(rec.get("extra_args", []))):
         return {}
     default = PretrainConfig().precision
     for r in rec["runs"]:
