@@ -26,16 +26,19 @@ the pipeline's default layout) and writes into --out (default experiments/result
   last 10 evaluations, averaged over seeds), ``score`` (the D4RL normalised score of
   ``return_mean``), the paper's Table 1 return and its normalised score, the online env steps,
   the dataset's source, whether the folder is comparable to the paper (the paper preset,
-  unchanged but for seeds and betas, on D4RL's data: `upq_jax.pipeline.report.comparable`) and
-  the device that ran it. The CQL row is the pretrained agents' final evaluation (``seeds``
-  counts the agents; no online steps, no last-10 mean).
-- table1.md: the same, as Table 1 (ours beside the paper's) and one line per cell ("-": not run),
-  followed by the aggregate.
+  unchanged but for seeds and betas, on D4RL's data: `upq_jax.pipeline.report.comparable`), its
+  ``protocol`` ("current", or "superseded: " and why: a dataset of an older recipe or CQL's older
+  estimator, `upq_jax.pipeline.report.superseded`) and the device that ran it. The CQL row is
+  the pretrained agents' final evaluation (``seeds`` counts the agents; no online steps, no
+  last-10 mean).
+- table1.md: the same, as Table 1 (ours beside the paper's; superseded tasks marked) and one
+  line per cell ("-": not run), followed by the aggregate.
 - figure2.png: the paper's Figure 2, 12 panels (rows random / medium / medium-replay /
   medium-expert, columns halfcheetah / hopper / walker2d), return vs online env steps, the mean
   over seeds and a band of +- one sample std; the paper's final numbers dashed; panels without
-  data say "not run yet".
-- aggregate.json: beyond the paper, over the tasks that have every method: the IQM and the mean
+  data say "not run yet"; a superseded task's title says so.
+- aggregate.json: beyond the paper, over the tasks made by the current protocol that have every
+  method (``superseded_tasks``: those left out): the IQM and the mean
   of the normalised final scores (runs x tasks) with stratified bootstrap 95% confidence
   intervals, and the probability that each UPQ beta improves on Off2OnRL with its 95% interval,
   computed by rliable (``pip install -e ".[stats]"``); --reps bootstrap replications, seeded by
@@ -66,12 +69,12 @@ from upq_jax.pipeline.ensembles import ensemble_dir
 from upq_jax.pipeline.folder import stage_devices
 from upq_jax.pipeline.plots import plot_figure2
 from upq_jax.pipeline.publish import PublishError, publish
-from upq_jax.pipeline.report import comparable, overrides
+from upq_jax.pipeline.report import comparable, overrides, superseded
 
 BETAS = (0.1, 0.01, 0.001, 0.0)
 LAST = 10  # evaluations averaged in last10_mean
 COLUMNS = ("task", "method", "seeds", "return_mean", "return_std", "last10_mean", "score", "paper", "paper_score",
-           "env_steps", "dataset_source", "comparable", "device")
+           "env_steps", "dataset_source", "comparable", "protocol", "device")
 
 
 def task_folder(results: Path, task: str, preset: str) -> Path:
@@ -152,8 +155,10 @@ def collect(results: Path, preset: str) -> tuple[list[dict], dict, dict]:
         info = {}
         if have:
             run_preset = cfg.get("preset", preset)
+            old = superseded(cfg, data)
             info = {"dataset_source": data.get("source"), "device": stage_devices(folder),
-                    "comparable": comparable(run_preset, overrides(folder, run_preset), data.get("source"))}
+                    "comparable": comparable(run_preset, overrides(folder, run_preset), data.get("source")),
+                    "protocol": "superseded: " + "; ".join(old) if old else "current"}
             scores[task] = {m: normalized_score(task, v[0]) for m, v in have.items()}
         for method in dict.fromkeys(METHODS + tuple(have)):
             rows.append(_cell(task, method, *have.get(method, (None, None, None)), info))
@@ -225,16 +230,22 @@ def to_markdown(rows: list[dict], agg: dict) -> str:
             r = by[(t, m)]
             ours = "-" if not r["seeds"] else f"{r['return_mean']:.1f} +- {_num(r['return_std'])} (n={r['seeds']})"
             cells.append(f"{ours} [{_num(r['paper'])}]")
-        lines.append(f"| {t} | " + " | ".join(cells) + " |")
+        old = (by[(t, "CQL")]["protocol"] or "").startswith("superseded")
+        lines.append(f"| {t}{' (superseded)' if old else ''} | " + " | ".join(cells) + " |")
     ran = [t for t in tasks if by[(t, "CQL")]["comparable"] is not None]
+    current = [t for t in ran if by[(t, "CQL")]["protocol"] == "current"]
     same = [t for t in ran if by[(t, "CQL")]["comparable"]]
-    lines += ["", f"Tasks with results: {len(ran)} of {len(tasks)}; comparable to the paper: {len(same)}"
-              + (f" ({', '.join(same)})." if same else "."), "", "## Every cell", "",
+    lines += ["", f"Tasks with results: {len(ran)} of {len(tasks)}; made by the current protocol: {len(current)}"
+              + (f" ({', '.join(current)})" if current else "") + f"; comparable to the paper: {len(same)}"
+              + (f" ({', '.join(same)})." if same else "."), "",
+              "(superseded): made on a dataset of an older recipe or with CQL's older estimator (the protocol "
+              "column below says which); kept until the task is made again, and left out of the aggregate.",
+              "", "## Every cell", "",
               f"last {LAST}: each seed's mean of its last {LAST} evaluations, averaged over seeds; normalised: "
               "D4RL score of the final mean; comparable: the paper preset, unchanged but for seeds and betas, "
               "on D4RL's data.", "",
               "| task | method | seeds | final return | last 10 | normalised | paper | paper normalised | "
-              "online env steps | data | comparable | device |", "|" + "---|" * 12]
+              "online env steps | data | comparable | protocol | device |", "|" + "---|" * 13]
     for r in rows:
         ran = bool(r["seeds"])
         lines.append(f"| {r['task']} | {r['method']} | {r['seeds']} | "
@@ -242,16 +253,19 @@ def to_markdown(rows: list[dict], agg: dict) -> str:
                      + f" | {_num(r['last10_mean'])} | {_num(r['score'])} | {_num(r['paper'])} | "
                        f"{_num(r['paper_score'])} | {r['env_steps'] if ran else '-'} | {r['dataset_source'] or '-'} | "
                        f"{'-' if r['comparable'] is None else 'yes' if r['comparable'] else 'no'} | "
-                       f"{r['device'] or '-'} |")
+                       f"{r['protocol'] or '-'} | {r['device'] or '-'} |")
     return "\n".join(lines + ["", *aggregate_markdown(agg)]) + "\n"
 
 
 def aggregate_markdown(agg: dict) -> list[str]:
     lines = ["## Aggregate over tasks (beyond the paper)", ""]
+    old = agg.get("superseded_tasks") or []
+    left_out = f" Left out as superseded: {', '.join(old)}." if old else ""
     if not agg["tasks"]:
-        return lines + ["No task has every method yet."]
+        return lines + ["No task made by the current protocol has every method yet." + left_out]
     runs = ", ".join(f"{m} {v['runs']}" for m, v in agg["methods"].items())
-    lines += [f"Over the {agg['n_tasks']} of {len(TASKS)} tasks that have every method ({', '.join(agg['tasks'])}): "
+    lines += [f"Over the {agg['n_tasks']} of {len(TASKS)} tasks that have every method, made by the current protocol "
+              f"({', '.join(agg['tasks'])}):{left_out} "
               f"{len(agg['comparable_tasks'])} of them comparable to the paper; "
               f"{agg['score']}; runs per task: {runs}. Stratified bootstrap {agg['confidence']:.0%} confidence "
               f"intervals ({agg['reps']} replications, seed {agg['bootstrap_seed']}), computed by rliable.", "",
@@ -312,12 +326,14 @@ def run_missing(tasks: list[str], results: Path, work: Path, ensembles: Path | N
 
 def write_outputs(results: Path, out: Path, preset: str, reps: int, seed: int) -> dict:
     rows, panels, scores = collect(results, preset)
-    agg = aggregate(scores, reps, seed)
+    old = {r["task"] for r in rows if (r["protocol"] or "").startswith("superseded")}
+    agg = aggregate({t: v for t, v in scores.items() if t not in old}, reps, seed)
+    agg["superseded_tasks"] = [t for t in TASKS if t in old]
     agg["comparable_tasks"] = [r["task"] for r in rows if r["method"] == "Off2OnRL" and r["task"] in agg["tasks"]
                                and r["comparable"]]
     written = [write_atomic(out / "table1.csv", to_csv(rows)), write_atomic(out / "table1.md", to_markdown(rows, agg)),
                write_json(out / "aggregate.json", agg)]
-    fig = plot_figure2(panels, out / "figure2.png")
+    fig = plot_figure2(panels, out / "figure2.png", labels={t: f"{t} (superseded)" for t in old if t in panels})
     return {"rows": rows, "aggregate": agg, "figure": fig, "wrote": [str(p) for p in written + [out / "figure2.png"]]}
 
 

@@ -94,11 +94,12 @@ def plot_panels(panels: dict[str, Panel], path: str | Path, ncols: int = 3) -> P
     return save_png(figure_panels(panels, ncols), path)
 
 
-def plot_figure2(panels: dict[str, Panel], path: str | Path):
+def plot_figure2(panels: dict[str, Panel], path: str | Path, labels: dict[str, str] | None = None):
     """The paper's Figure 2: the 12 tasks (rows random / medium / medium-replay / medium-expert,
-    columns halfcheetah / hopper / walker2d); tasks missing from `panels` say "not run yet".
-    Writes `path` and returns the Figure."""
-    fig = figure_panels({task: panels.get(task) for task in TASKS}, ncols=3)
+    columns halfcheetah / hopper / walker2d); tasks missing from `panels` say "not run yet";
+    `labels` titles a task's panel otherwise than by its name. Writes `path` and returns the Figure."""
+    labels = labels or {}
+    fig = figure_panels({labels.get(task, task): panels.get(task) for task in TASKS}, ncols=3)
     save_png(fig, path)
     return fig
 
