@@ -1,0 +1,104 @@
+"""What the matmul precision does to CQL's critic values at fixed weights: the CQL gap and Q of a
+pretrained ensemble's critics computed at several precisions on the same states and sampled
+actions, against full float32.
+
+    python experiments/benchmarks/precision_gap.py OUT.json [--ensemble hopper-medium]
+        [--task hopper-medium] [--size 20000] [--states 4096] [--precisions bfloat16 ...]
+
+For each agent of the ensemble (a task name with a shipped ensemble, or a file): 4096 states of
+the task's dataset (generated at --size transitions where it has to be), the CQL loss's
+1 + 3 x 10 actions per state drawn once (uniform, pi(.|s) and pi(.|s') scored at s, the policy's
+forward pass in float32), then `upq_jax.agents.cql.critic_values` and `conservative_gap` at each
+precision. Recorded per agent and precision: the gap, the mean Q on the data, and the error of
+every Q against float32 (mean and standard deviation). Separates what rounding adds to the gap
+when it is measured from what a run at that precision learns (precision_learning.py).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from upq_jax import config as C
+from upq_jax import pipeline as P
+from upq_jax.agents import cql
+from upq_jax.bench import record_header
+from upq_jax.checkpoint import write_json
+from upq_jax.distributions import tanh_gaussian_sample
+from upq_jax.networks import PRECISIONS, AgentSpec
+from upq_jax.pipeline.ensembles import resolve_ensemble
+from upq_jax.training.pretrain import load_ensemble
+
+NUM_RANDOM = cql.CQLConfig.num_random
+
+
+def critic_numbers(spec: AgentSpec, precision: str, actor, critic, obs, next_obs, action, key):
+    """(gap, mean Q on the data, every Q [2, 1 + 3K, B]) of one agent at `precision`; the
+    sampled actions depend on `key` alone (the policy runs in float32)."""
+    b, a_dim = obs.shape[0], spec.action_dim
+    f32 = dataclasses.replace(spec, precision="float32")
+    mu2, log_std2 = f32.actor_apply(actor, jnp.concatenate([obs, next_obs]))
+    mu, std, mu_n, std_n = mu2[:b], jnp.exp(log_std2[:b]), mu2[b:], jnp.exp(log_std2[b:])
+    k_rand, k_curr, k_next = jax.random.split(key, 3)
+    rand_a = jax.random.uniform(k_rand, (NUM_RANDOM, b, a_dim), minval=-1.0, maxval=1.0)
+    curr_a, curr_logp = tanh_gaussian_sample(k_curr, mu, std, (NUM_RANDOM,))
+    next_a, next_logp = tanh_gaussian_sample(k_next, mu_n, std_n, (NUM_RANDOM,))
+    q, q_rand, q_next, q_curr = cql.critic_values(dataclasses.replace(spec, precision=precision), critic, obs, obs,
+                                                  action, rand_a, next_a, curr_a)
+    gap = cql.conservative_gap(q, q_rand, q_next, q_curr, next_logp, curr_logp, a_dim, jnp.float32(1.0))
+    every_q = jnp.concatenate([q[:, None], q_rand, q_next, q_curr], axis=1)
+    return float(jnp.mean(gap)), float(jnp.mean(q)), np.asarray(every_q)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("out", type=Path, help="the record to write (JSON)")
+    p.add_argument("--ensemble", default="hopper-medium", help="a task name with a shipped ensemble, or a file")
+    p.add_argument("--task", default=None, help="whose dataset gives the states (default: --ensemble's task)")
+    p.add_argument("--size", type=int, default=20_000, help="transitions of a dataset generated for this")
+    p.add_argument("--states", type=int, default=4096)
+    p.add_argument("--precisions", nargs="+", default=["default", "bfloat16", "bfloat16-activations"],
+                   choices=PRECISIONS, help="compared with float32")
+    a = p.parse_args(argv)
+    path = resolve_ensemble(a.ensemble)
+    spec, params, meta = load_ensemble(path)
+    task = a.task or meta.get("task")
+    if task is None:
+        p.error(f"{path} names no task; pass --task")
+    st = P.Stages(task, "data", C.DataConfig(size=a.size), C.PretrainConfig(), C.FinetuneConfig(), Path("."))
+    dataset, info = P.resolve(st)
+    t = dataset.transitions
+    if a.states > dataset.size:
+        p.error(f"--states {a.states}: the dataset has {dataset.size} transitions")
+    idx = np.sort(np.random.default_rng(0).choice(dataset.size, a.states, replace=False))
+    obs, next_obs, action = t.obs[idx], t.next_obs[idx], t.action[idx]
+    rows = []
+    for i in range(int(meta["n_members"])):
+        actor, critic = (jax.tree.map(lambda x, i=i: x[i], params[k]) for k in ("actor", "critic"))
+        key = jax.random.key(i)
+        gap0, q0, every0 = critic_numbers(spec, "float32", actor, critic, obs, next_obs, action, key)
+        for prec in a.precisions:
+            gap, q, every = critic_numbers(spec, prec, actor, critic, obs, next_obs, action, key)
+            err = every - every0
+            rows.append({"agent": i, "precision": prec, "gap": gap, "gap_float32": gap0, "gap_diff": gap - gap0,
+                         "q_data": q, "q_data_float32": q0, "q_error_mean": float(err.mean()),
+                         "q_error_std": float(err.std())})
+            print({k: round(v, 4) if isinstance(v, float) else v for k, v in rows[-1].items()})
+    summary = {prec: {"gap_diff_mean": float(np.mean([r["gap_diff"] for r in rows if r["precision"] == prec])),
+                      "q_error_std_mean": float(np.mean([r["q_error_std"] for r in rows if r["precision"] == prec]))}
+               for prec in a.precisions}
+    write_json(a.out, {**record_header("precision_gap"), "ensemble": str(a.ensemble), "task": task,
+                       "dataset": {"source": info.source, "n_transitions": info.n_transitions},
+                       "states": a.states, "actions_per_state": 1 + 3 * NUM_RANDOM, "rows": rows,
+                       "summary": summary})
+    print(summary)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
