@@ -2,6 +2,7 @@
 --version, --debug, every option described, and the notice of a long run on a machine without GPU."""
 
 import dataclasses
+import tomllib
 import warnings
 from pathlib import Path
 
@@ -69,6 +70,8 @@ def test_a_missing_logger_package_is_refused_first(bare, capsys, monkeypatch):
 def test_version(capsys):
     rc, out, _ = run(["--version"], capsys)
     assert rc == 0 and out.strip() == f"upq_jax {__version__}"
+    pyproject = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())
+    assert pyproject["project"]["version"] == __version__  # the package says what it was installed as
 
 
 @pytest.mark.parametrize("how", ["option", "first", "env"])

@@ -2,6 +2,7 @@
 
 import json
 import shutil
+import subprocess
 import sys
 
 import jax
@@ -9,10 +10,13 @@ import mujoco
 import numpy as np
 import pytest
 from cli_runs import interrupt_then_resume, run, write_random_hopper
+from scripts import ROOT
 
+from upq_jax.checkpoint import Checkpointer
 from upq_jax.pipeline import folder as results_folder
 from upq_jax.pipeline import placement
 from upq_jax.training import pretrain as P
+from upq_jax.version import __version__, source_commit
 
 
 @pytest.fixture(scope="module")
@@ -379,6 +383,31 @@ def test_stage_devices_line_from_the_stage_records(tmp_path):
     assert results_folder.stage_devices(out) == "fine-tuning: H100; pretraining: H200 (epochs 1-386), H100 (387-1000)"
     (out / "finetune" / "done.json").write_text("{}")  # no record at all: pretraining alone is named
     assert results_folder.stage_devices(out) == "pretraining: H200 (epochs 1-386), H100 (387-1000)"
+
+
+def test_devices_json_records_the_device_and_commit_of_each_resuming_process(tmp_path):
+    git = lambda *a: subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True).stdout.strip()  # noqa: E731
+    head = git("rev-parse", "--short", "HEAD")
+    assert source_commit() == head
+    assert source_commit(mark_dirty=True) == head + ("+dirty" if git("status", "--porcelain",
+                                                                     "--untracked-files=no") else "")
+
+    class At:  # a checkpointer whose latest checkpoint is epoch `step`
+        def __init__(self, step):
+            self.step = step
+
+        def latest_step(self):
+            return self.step
+
+    d = tmp_path / "pretrain"
+    d.mkdir()
+    results_folder.record_device(d, Checkpointer(tmp_path / "ckpt"))  # nothing saved yet: epoch 1
+    results_folder.record_device(d, At(40))
+    results_folder.record_device(d, At(20))  # the process that ran past epoch 20 is replaced
+    rows = json.loads((d / "devices.json").read_text())
+    assert [r["first_epoch"] for r in rows] == [1, 21]
+    assert all(r == {"device": jax.devices()[0].device_kind, "first_epoch": r["first_epoch"],
+                     "commit": source_commit(mark_dirty=True), "upq_jax": __version__} for r in rows)
 
 
 def test_generated_datasets_of_other_settings_get_their_own_folders(tmp_path, monkeypatch, hopper_file):

@@ -1,3 +1,26 @@
-"""The package version (one place; pyproject.toml reads it)."""
+"""The package version (pyproject.toml's, checked by a test) and the commit of the code running."""
+
+from __future__ import annotations
+
+import os
+import subprocess
 
 __version__ = "0.1.0"
+
+
+def source_commit(mark_dirty: bool = False) -> str | None:
+    """The short commit of the git checkout this package runs from (None outside one, or where
+    git is missing); `mark_dirty` appends "+dirty" when tracked files differ from it."""
+    here = os.path.dirname(os.path.abspath(__file__))
+
+    def git(*args: str) -> str | None:
+        try:
+            out = subprocess.run(["git", *args], cwd=here, capture_output=True, text=True, timeout=30)
+        except (OSError, subprocess.SubprocessError):
+            return None
+        return out.stdout.strip() if out.returncode == 0 else None
+
+    commit = git("rev-parse", "--short", "HEAD")
+    if commit and mark_dirty and git("status", "--porcelain", "--untracked-files=no"):
+        commit += "+dirty"
+    return commit or None

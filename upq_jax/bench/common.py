@@ -6,7 +6,6 @@ from __future__ import annotations
 import datetime
 import os
 import platform
-import subprocess
 import time
 from collections.abc import Callable
 
@@ -17,6 +16,7 @@ import numpy as np
 from upq_jax.data import Dataset
 from upq_jax.networks import AgentSpec
 from upq_jax.types import Transition
+from upq_jax.version import source_commit
 
 
 def device_info() -> dict:
@@ -35,10 +35,7 @@ def device_info() -> dict:
 def record_header(bench: str) -> dict:
     """The head of a benchmark record: its name, today's date, the checkout's short commit (None
     outside a git checkout) and `device_info()`."""
-    here = os.path.dirname(os.path.abspath(__file__))
-    git = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=here, capture_output=True, text=True)
-    return {"bench": bench, "date": datetime.date.today().isoformat(),
-            "commit": git.stdout.strip() if git.returncode == 0 else None, **device_info()}
+    return {"bench": bench, "date": datetime.date.today().isoformat(), "commit": source_commit(), **device_info()}
 
 
 def time_fn(fn: Callable[[], object], repeats: int = 5) -> tuple[float, list[float]]:

@@ -14,6 +14,7 @@ import jax
 from upq_jax import config as C
 from upq_jax.checkpoint import Checkpointer, write_json
 from upq_jax.pipeline.settings import Stages
+from upq_jax.version import __version__, source_commit
 
 Log = Callable[[str], None]
 
@@ -87,13 +88,16 @@ def stage_dir(out: Path, name: str, fp: str, force: bool, log: Log) -> tuple[Pat
 
 
 def record_device(d: Path, ckpt: Checkpointer) -> None:
-    """``d/devices.json``: which device ran which epochs of the stage, as
-    [{"device", "first_epoch"}], one entry per process that resumed it (epochs a process
-    ran past its last checkpoint are redone by the next, which replaces its entry)."""
+    """``d/devices.json``: which device and code ran which epochs of the stage, as
+    [{"device", "first_epoch", "commit", "upq_jax"}] (the checkout's commit, "+dirty" when its
+    tracked files differ from it; None outside git), one entry per process that resumed it
+    (epochs a process ran past its last checkpoint are redone by the next, which replaces its entry)."""
     path, first = d / "devices.json", (ckpt.latest_step() or 0) + 1
     seen = json.loads(path.read_text()) if path.exists() else []
     seen = [x for x in seen if x["first_epoch"] < first] + [{"device": jax.devices()[0].device_kind,
-                                                             "first_epoch": first}]
+                                                             "first_epoch": first,
+                                                             "commit": source_commit(mark_dirty=True),
+                                                             "upq_jax": __version__}]
     write_json(path, seen)
 
 
