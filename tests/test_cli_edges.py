@@ -2,6 +2,9 @@
 --version, --debug, every option described, and the notice of a long run on a machine without GPU."""
 
 import dataclasses
+import importlib.util
+import shutil
+import subprocess
 import tomllib
 import warnings
 from pathlib import Path
@@ -9,7 +12,7 @@ from pathlib import Path
 import pytest
 import tyro
 
-from upq_jax import cli
+from upq_jax import cli, version
 from upq_jax import config as C
 from upq_jax.pipeline import Stages
 from upq_jax.version import __version__
@@ -72,6 +75,23 @@ def test_version(capsys):
     assert rc == 0 and out.strip() == f"upq_jax {__version__}"
     pyproject = tomllib.loads((Path(__file__).parents[1] / "pyproject.toml").read_text())
     assert pyproject["project"]["version"] == __version__  # the package says what it was installed as
+
+
+def test_source_commit_is_none_for_a_copy_outside_its_checkout(tmp_path):
+    """A package installed into site-packages names no commit, even where that folder lies in
+    another repository (a project's .venv)."""
+    other = tmp_path / "project"
+    pkg = other / ".venv" / "site-packages" / "upq_jax"
+    pkg.mkdir(parents=True)
+    shutil.copy(version.__file__, pkg / "version.py")
+    for cmd in (["init", "-q"], ["-c", "user.email=a@b", "-c", "user.name=a", "commit", "-q", "--allow-empty",
+                                 "-m", "x"]):
+        subprocess.run(["git", *cmd], cwd=other, check=True, capture_output=True)
+    spec = importlib.util.spec_from_file_location("copied_version", pkg / "version.py")
+    copied = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(copied)
+    assert copied.source_commit() is None and copied.source_commit(mark_dirty=True) is None
+    assert version.source_commit() is not None  # this checkout's own package does name one
 
 
 @pytest.mark.parametrize("how", ["option", "first", "env"])

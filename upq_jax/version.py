@@ -9,8 +9,9 @@ __version__ = "0.1.0"
 
 
 def source_commit(mark_dirty: bool = False) -> str | None:
-    """The short commit of the git checkout this package runs from (None outside one, or where
-    git is missing); `mark_dirty` appends "+dirty" when tracked files differ from it."""
+    """The short commit of the git checkout this package runs from (None outside one, e.g.
+    installed into site-packages, even inside another repository, or where git is missing);
+    `mark_dirty` appends "+dirty" when tracked files differ from it."""
     here = os.path.dirname(os.path.abspath(__file__))
 
     def git(*args: str) -> str | None:
@@ -20,6 +21,9 @@ def source_commit(mark_dirty: bool = False) -> str | None:
             return None
         return out.stdout.strip() if out.returncode == 0 else None
 
+    top = git("rev-parse", "--show-toplevel")
+    if top is None or os.path.realpath(top) != os.path.realpath(os.path.dirname(here)):
+        return None  # not the checkout whose root holds this package
     commit = git("rev-parse", "--short", "HEAD")
     if commit and mark_dirty and git("status", "--porcelain", "--untracked-files=no"):
         commit += "+dirty"
