@@ -351,11 +351,15 @@ def test_summary_of_a_folder_with_pretraining_only(tmp_path):
     assert P_.summarize(out, "walker2d-medium-replay", "paper")[0]["device"] == \
         "fine-tuning: H100; pretraining: H100 (epochs 1-620), H200 (621-1000)"
     assert P_.format_devices([{"device": "H100", "first_epoch": 1}, {"device": "H100", "first_epoch": 9}], 20) \
-        == "H100"
+        == "H100 (resumed at epoch 9)"
+    assert P_.format_devices([{"device": "H100", "first_epoch": 1}], 20) == "H100" and P_.format_devices([], 5) == \
+        "unrecorded"
     assert P_.format_devices([{"device": "H100", "first_epoch": 9}], 20) == "unrecorded (epochs 1-8), H100 (9-20)"
     three = [{"device": "H200", "first_epoch": 1}, {"device": "H100", "first_epoch": 387},
              {"device": "H100", "first_epoch": 922}]  # two processes on H100s: one range
-    assert P_.format_devices(three, 1000) == "H200 (epochs 1-386), H100 (387-1000)"
+    assert P_.format_devices(three, 1000) == "H200 (epochs 1-386), H100 (387-1000, resumed at epoch 922)"
+    four = three + [{"device": "H100", "first_epoch": 950}]
+    assert P_.format_devices(four, 1000) == "H200 (epochs 1-386), H100 (387-1000, resumed at epochs 922, 950)"
     shutil.rmtree(out / "finetune")
     (out / "pretrain" / "done.json").unlink()
     with pytest.raises(ValueError, match="no finished pretraining and no fine-tuning evaluations yet"):
@@ -373,16 +377,24 @@ def test_stage_devices_line_from_the_stage_records(tmp_path):
     (out / "config.json").write_text(json.dumps({"pretrain": {"epochs": 1000}, "finetune": {"epochs": 200}}))
     write = lambda stage, devs: (out / stage / "devices.json").write_text(json.dumps(  # noqa: E731
         [{"device": d, "first_epoch": e} for d, e in devs]))
+    write("pretrain", [("H200", 1)])
+    write("finetune", [("H200", 1)])
+    assert results_folder.stage_devices(out) == "H200"
     write("pretrain", [("H200", 1), ("H200", 375)])
     write("finetune", [("H200", 1), ("H200", 152)])
-    assert results_folder.stage_devices(out) == "H200"
+    assert results_folder.stage_devices(out) == \
+        "fine-tuning: H200 (resumed at epoch 152); pretraining: H200 (resumed at epoch 375)"
+    write("finetune", [("H200", 1)])
     write("pretrain", [("H200", 1), ("H100", 387), ("H100", 922)])
-    assert results_folder.stage_devices(out) == "fine-tuning: H200; pretraining: H200 (epochs 1-386), H100 (387-1000)"
+    assert results_folder.stage_devices(out) == \
+        "fine-tuning: H200; pretraining: H200 (epochs 1-386), H100 (387-1000, resumed at epoch 922)"
     (out / "finetune" / "devices.json").unlink()  # fine-tuned before devices.json existed
     (out / "finetune" / "done.json").write_text(json.dumps({"device": "H100"}))
-    assert results_folder.stage_devices(out) == "fine-tuning: H100; pretraining: H200 (epochs 1-386), H100 (387-1000)"
+    assert results_folder.stage_devices(out) == \
+        "fine-tuning: H100; pretraining: H200 (epochs 1-386), H100 (387-1000, resumed at epoch 922)"
     (out / "finetune" / "done.json").write_text("{}")  # no record at all: pretraining alone is named
-    assert results_folder.stage_devices(out) == "pretraining: H200 (epochs 1-386), H100 (387-1000)"
+    assert results_folder.stage_devices(out) == \
+        "pretraining: H200 (epochs 1-386), H100 (387-1000, resumed at epoch 922)"
 
 
 def test_devices_json_records_the_device_and_commit_of_each_resuming_process(tmp_path):

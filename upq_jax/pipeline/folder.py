@@ -104,15 +104,26 @@ def record_device(d: Path, ckpt: Checkpointer) -> None:
 def format_devices(devices: list[dict], n_epochs: int) -> str:
     """[{"device", "first_epoch"}] -> "A" or "A (epochs 1-620), B (621-1000)"; epochs before
     the first entry (a stage begun before devices.json existed) are "unrecorded"; consecutive
-    processes on the same kind of device make one range."""
+    processes on the same kind of device make one range, which names where it resumed
+    ("A (resumed at epoch 375)", "A (epochs 1-386), B (387-1000, resumed at 922)")."""
     if devices and devices[0]["first_epoch"] > 1:
         devices = [{"device": "unrecorded", "first_epoch": 1}, *devices]
-    devices = [x for i, x in enumerate(devices) if i == 0 or x["device"] != devices[i - 1]["device"]]
-    if len(devices) <= 1:
-        return devices[0]["device"] if devices else "unrecorded"
-    ends = [x["first_epoch"] - 1 for x in devices[1:]] + [n_epochs]
-    return ", ".join(f"{x['device']} ({'epochs ' if i == 0 else ''}{x['first_epoch']}-{end})"
-                     for i, (x, end) in enumerate(zip(devices, ends, strict=True)))
+    groups: list[tuple[str, list[int]]] = []  # (device, the first epochs of its processes)
+    for x in devices:
+        if groups and groups[-1][0] == x["device"]:
+            groups[-1][1].append(x["first_epoch"])
+        else:
+            groups.append((x["device"], [x["first_epoch"]]))
+    if not groups:
+        return "unrecorded"
+    resumed = lambda firsts: f"resumed at epoch{'s' * (len(firsts) > 2)} {', '.join(map(str, firsts[1:]))}"  # noqa: E731
+    if len(groups) == 1:
+        device, firsts = groups[0]
+        return device + (f" ({resumed(firsts)})" if len(firsts) > 1 else "")
+    ends = [firsts[0] - 1 for _, firsts in groups[1:]] + [n_epochs]
+    return ", ".join(f"{device} ({'epochs ' if i == 0 else ''}{firsts[0]}-{end}"
+                     + (f", {resumed(firsts)}" if len(firsts) > 1 else "") + ")"
+                     for i, ((device, firsts), end) in enumerate(zip(groups, ends, strict=True)))
 
 
 def file_stamp(path: Path) -> str:
