@@ -278,6 +278,26 @@ def test_results_folder_guards(tmp_path, hopper_file, capsys):
     assert rc == 2 and "not writable" in cap.err and len(cap.err.strip().splitlines()) == 1
 
 
+def test_a_stage_made_otherwise_is_never_overwritten_without_force(tmp_path, hopper_file, capsys):
+    out = tmp_path / "res"
+    base = ["pretrain", "--task", "hopper-medium", "--preset", "test", "--no-progress", "--out", str(out)]
+    one = ["--pretrain.epochs", "1", "--pretrain.eval-every", "1"]
+    assert run(base + one + ["--data.dataset", str(hopper_file)], capsys)[0] == 0
+    done = (out / "pretrain" / "done.json").read_text()
+    other = write_random_hopper(tmp_path / "other" / "hopper_medium-v2.hdf5", timeouts_every=None)
+    rc, cap = run(base + one + ["--data.dataset", str(other)], capsys)
+    assert rc == 2 and len(cap.err.strip().splitlines()) == 1
+    assert "was made on other data" in cap.err and str(hopper_file) in cap.err and str(other) in cap.err
+    rc, cap = run(base + ["--pretrain.epochs", "2", "--pretrain.eval-every", "1", "--data.dataset", str(hopper_file)],
+                  capsys)
+    assert rc == 2 and "was made with a different pretrain config" in cap.err and "--force" in cap.err
+    assert (out / "pretrain" / "done.json").read_text() == done  # both refusals left the stage as it was
+    rc, cap = run(base + one + ["--data.dataset", str(other), "--force"], capsys)
+    assert rc == 0 and "--force: removing" in cap.out
+    assert json.loads((out / "pretrain" / "stage.json").read_text())["data"]["path"] == str(other)
+    assert (out / "pretrain" / "done.json").read_text() != done
+
+
 def test_eval_site_choices(monkeypatch):
     import dataclasses
 

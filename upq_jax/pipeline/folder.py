@@ -63,14 +63,32 @@ def record_config(st: Stages) -> None:
                                         "pretrain": C.to_dict(st.pretrain), "finetune": C.to_dict(st.finetune)})
 
 
-def stage_dir(out: Path, name: str, fp: str, force: bool, log: Log) -> tuple[Path, bool]:
-    """(folder, done) for a stage; clears it when forced or when it belongs to another config."""
+def _describe_data(data: dict) -> str:
+    """A data fingerprint (`pipeline.datasets.data_fingerprint`) in words."""
+    mean = data.get("return_mean")
+    return (f"{data.get('path')}, {data.get('n')} transitions, return mean "
+            + (f"{mean:.6g}" if isinstance(mean, float) else str(mean)))
+
+
+def stage_dir(out: Path, name: str, fp: str, force: bool, log: Log,
+              data: dict | None = None) -> tuple[Path, bool]:
+    """(folder, done) for a stage. A folder made with another fingerprint (its config or
+    anything upstream) stops with a one-line error, which names the data where the stage's
+    `data` (its data fingerprint, kept in stage.json) is what changed; `force` clears it instead."""
     d = out / name
     done, stage = d / "done.json", d / "stage.json"
     if d.exists():
-        old = json.loads(stage.read_text()).get("fingerprint") if stage.exists() else None
+        rec = json.loads(stage.read_text()) if stage.exists() else {}
+        old = rec.get("fingerprint")
         if force or (old is not None and old != fp):
             if not force:
+                before = rec.get("data")
+                if data is not None and before is not None and before != data:
+                    raise ResultsFolderError(
+                        f"{d} was made on other data ({_describe_data(before)}; now {_describe_data(data)}); "
+                        "a generated dataset depends on the kind of device that builds it (docs/datasets.md): "
+                        "pass --force to redo the stage on this data or choose another --out"
+                    )
                 raise ResultsFolderError(
                     f"{d} was made with a different {name} config (or upstream data); "
                     "pass --force to redo it or choose another --out"
@@ -83,7 +101,7 @@ def stage_dir(out: Path, name: str, fp: str, force: bool, log: Log) -> tuple[Pat
         elif stage.exists():
             log(f"[{name}] resuming unfinished stage in {d}")
     d.mkdir(parents=True, exist_ok=True)
-    write_json(stage, {"fingerprint": fp})
+    write_json(stage, {"fingerprint": fp, **({"data": data} if data is not None else {})})
     return d, False
 
 

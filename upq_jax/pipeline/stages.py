@@ -43,7 +43,7 @@ from upq_jax.training.sharding import default_mesh
 def stage_pretrain(st: Stages, dataset: Dataset, info: DatasetInfo, log: Log = print) -> Path:
     cfg = st.pretrain
     fp = C.fingerprint(cfg, data_fingerprint(info))
-    d, done = stage_dir(st.out, "pretrain", fp, st.force, log)
+    d, done = stage_dir(st.out, "pretrain", fp, st.force, log, data_fingerprint(info))
     ens_path = d / "ensemble.msgpack"
     if done:
         return ens_path
@@ -120,7 +120,7 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
                    log: Log = print) -> Path:
     cfg = st.finetune
     fp = C.fingerprint(cfg, data_fingerprint(info), str(ensemble_path), file_stamp(ensemble_path))
-    d, done = stage_dir(st.out, "finetune", fp, st.force, log)
+    d, done = stage_dir(st.out, "finetune", fp, st.force, log, data_fingerprint(info))
     if done:
         return d
     spec, params, _ = pretrain.load_ensemble(ensemble_path)
@@ -150,7 +150,7 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
             density.DensityHParams.create(lr=cfg.lr, temperature=cfg.temperature),
         ) for r in runs
     ])
-    write_json(d / "stage.json", {"fingerprint": fp, "runs": runs})
+    write_json(d / "stage.json", {"fingerprint": fp, "data": data_fingerprint(info), "runs": runs})
     mesh = default_mesh(len(runs))
     train_fn = F.make_epoch_fn(env, loop_cfg, mesh=mesh)
     train_eval_fn = F.make_epoch_fn(env, loop_cfg, mesh=mesh, evaluate=True)
