@@ -123,7 +123,7 @@ def format_devices(devices: list[dict], n_epochs: int) -> str:
     """[{"device", "first_epoch"}] -> "A" or "A (epochs 1-620), B (621-1000)"; epochs before
     the first entry (a stage begun before devices.json existed) are "unrecorded"; consecutive
     processes on the same kind of device make one range, which names where it resumed
-    ("A (resumed at epoch 375)", "A (epochs 1-386), B (387-1000, resumed at 922)")."""
+    ("A (resumed at epoch 375)", "A (epochs 1-386), B (387-1000, resumed at epoch 922)")."""
     if devices and devices[0]["first_epoch"] > 1:
         devices = [{"device": "unrecorded", "first_epoch": 1}, *devices]
     groups: list[tuple[str, list[int]]] = []  # (device, the first epochs of its processes)
