@@ -213,6 +213,10 @@ def aggregate(scores: dict[str, dict[str, np.ndarray]], reps: int = 2000, seed: 
     return out
 
 
+def _is_superseded(row: dict) -> bool:
+    return (row["protocol"] or "").startswith("superseded")
+
+
 def _num(x, digits: int = 1) -> str:
     return "-" if x is None else f"{x:.{digits}f}"
 
@@ -230,8 +234,7 @@ def to_markdown(rows: list[dict], agg: dict) -> str:
             r = by[(t, m)]
             ours = "-" if not r["seeds"] else f"{r['return_mean']:.1f} +- {_num(r['return_std'])} (n={r['seeds']})"
             cells.append(f"{ours} [{_num(r['paper'])}]")
-        old = (by[(t, "CQL")]["protocol"] or "").startswith("superseded")
-        lines.append(f"| {t}{' (superseded)' if old else ''} | " + " | ".join(cells) + " |")
+        lines.append(f"| {t}{' (superseded)' if _is_superseded(by[(t, 'CQL')]) else ''} | " + " | ".join(cells) + " |")
     ran = [t for t in tasks if by[(t, "CQL")]["comparable"] is not None]
     current = [t for t in ran if by[(t, "CQL")]["protocol"] == "current"]
     same = [t for t in ran if by[(t, "CQL")]["comparable"]]
@@ -326,7 +329,7 @@ def run_missing(tasks: list[str], results: Path, work: Path, ensembles: Path | N
 
 def write_outputs(results: Path, out: Path, preset: str, reps: int, seed: int) -> dict:
     rows, panels, scores = collect(results, preset)
-    old = {r["task"] for r in rows if (r["protocol"] or "").startswith("superseded")}
+    old = {r["task"] for r in rows if _is_superseded(r)}
     agg = aggregate({t: v for t, v in scores.items() if t not in old}, reps, seed)
     agg["superseded_tasks"] = [t for t in TASKS if t in old]
     agg["comparable_tasks"] = [r["task"] for r in rows if r["method"] == "Off2OnRL" and r["task"] in agg["tasks"]

@@ -42,8 +42,9 @@ from upq_jax.training.sharding import default_mesh
 
 def stage_pretrain(st: Stages, dataset: Dataset, info: DatasetInfo, log: Log = print) -> Path:
     cfg = st.pretrain
-    fp = C.fingerprint(cfg, data_fingerprint(info))
-    d, done = stage_dir(st.out, "pretrain", fp, st.force, log, data_fingerprint(info))
+    data = data_fingerprint(info)
+    fp = C.fingerprint(cfg, data)
+    d, done = stage_dir(st.out, "pretrain", fp, st.force, log, data)
     ens_path = d / "ensemble.msgpack"
     if done:
         return ens_path
@@ -119,8 +120,9 @@ def run_grid(cfg: C.FinetuneConfig) -> list[dict]:
 def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_path: Path,
                    log: Log = print) -> Path:
     cfg = st.finetune
-    fp = C.fingerprint(cfg, data_fingerprint(info), str(ensemble_path), file_stamp(ensemble_path))
-    d, done = stage_dir(st.out, "finetune", fp, st.force, log, data_fingerprint(info))
+    data = data_fingerprint(info)
+    fp = C.fingerprint(cfg, data, str(ensemble_path), file_stamp(ensemble_path))
+    d, done = stage_dir(st.out, "finetune", fp, st.force, log, data)
     if done:
         return d
     spec, params, _ = pretrain.load_ensemble(ensemble_path)
@@ -150,7 +152,7 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
             density.DensityHParams.create(lr=cfg.lr, temperature=cfg.temperature),
         ) for r in runs
     ])
-    write_json(d / "stage.json", {"fingerprint": fp, "data": data_fingerprint(info), "runs": runs})
+    write_json(d / "stage.json", {"fingerprint": fp, "data": data, "runs": runs})
     mesh = default_mesh(len(runs))
     train_fn = F.make_epoch_fn(env, loop_cfg, mesh=mesh)
     train_eval_fn = F.make_epoch_fn(env, loop_cfg, mesh=mesh, evaluate=True)
