@@ -7,11 +7,12 @@ actions, against full float32.
 
 For each agent of the ensemble (a task name with a shipped ensemble, or a file): 4096 states of
 the task's dataset (generated at --size transitions where it has to be), the CQL loss's
-1 + 3 x 10 actions per state drawn once (uniform, pi(.|s) and pi(.|s') scored at s, the policy's
-forward pass in float32), then `upq_jax.agents.cql.critic_values` and `conservative_gap` at each
-precision. Recorded per agent and precision: the gap, the mean Q on the data, and the error of
-every Q against float32 (mean and standard deviation). Separates what rounding adds to the gap
-when it is measured from what a run at that precision learns (precision_learning.py).
+1 + 3 x 10 actions per state drawn once by `cql.conservative_actions` (uniform, pi(.|s) and
+pi(.|s') scored at s, the policy's forward pass in float32), then `cql.critic_values` and
+`conservative_gap` at each precision. Recorded per agent and precision: the gap, the mean Q on
+the data, and the error of every Q against float32 (mean and standard deviation). Separates what
+rounding adds to the gap when it is measured from what a run at that precision learns
+(precision_learning.py).
 """
 
 from __future__ import annotations
@@ -29,7 +30,6 @@ from upq_jax import pipeline as P
 from upq_jax.agents import cql
 from upq_jax.bench import record_header
 from upq_jax.checkpoint import write_json
-from upq_jax.distributions import tanh_gaussian_sample
 from upq_jax.networks import PRECISIONS, AgentSpec
 from upq_jax.pipeline.ensembles import resolve_ensemble
 from upq_jax.training.pretrain import load_ensemble
@@ -44,10 +44,8 @@ def critic_numbers(spec: AgentSpec, precision: str, actor, critic, obs, next_obs
     f32 = dataclasses.replace(spec, precision="float32")
     mu2, log_std2 = f32.actor_apply(actor, jnp.concatenate([obs, next_obs]))
     mu, std, mu_n, std_n = mu2[:b], jnp.exp(log_std2[:b]), mu2[b:], jnp.exp(log_std2[b:])
-    k_rand, k_curr, k_next = jax.random.split(key, 3)
-    rand_a = jax.random.uniform(k_rand, (NUM_RANDOM, b, a_dim), minval=-1.0, maxval=1.0)
-    curr_a, curr_logp = tanh_gaussian_sample(k_curr, mu, std, (NUM_RANDOM,))
-    next_a, next_logp = tanh_gaussian_sample(k_next, mu_n, std_n, (NUM_RANDOM,))
+    rand_a, (curr_a, curr_logp), (next_a, next_logp) = cql.conservative_actions(
+        tuple(jax.random.split(key, 3)), mu, std, mu_n, std_n, NUM_RANDOM)
     q, q_rand, q_next, q_curr = cql.critic_values(dataclasses.replace(spec, precision=precision), critic, obs, obs,
                                                   action, rand_a, next_a, curr_a)
     gap = cql.conservative_gap(q, q_rand, q_next, q_curr, next_logp, curr_logp, a_dim, jnp.float32(1.0))

@@ -121,6 +121,18 @@ def init(key: jax.Array, config: CQLConfig) -> CQLState:
     )
 
 
+def conservative_actions(keys, mu, std, mu_next, std_next, num_random: int):
+    """The actions CQL's logsumexp samples per state, ``num_random`` of each kind: uniform in
+    [-1, 1]^A ``[K, B, A]``, then (actions, log-probs) ``[K, B, A]``, ``[K, B]`` from pi(.|s) and
+    from pi(.|s'), given the policy's mean and std at s (mu, std ``[B, A]``) and at s'.
+    keys: (uniform, pi(.|s), pi(.|s')); `update` draws them from its key."""
+    k_rand, k_curr, k_next = keys
+    b, a_dim = mu.shape
+    rand_a = jax.random.uniform(k_rand, (num_random, b, a_dim), minval=-1.0, maxval=1.0)
+    return (rand_a, tanh_gaussian_sample(k_curr, mu, std, (num_random,)),
+            tanh_gaussian_sample(k_next, mu_next, std_next, (num_random,)))
+
+
 def critic_values(
     spec: AgentSpec,
     critic,
@@ -205,10 +217,8 @@ def update(
         q_targ = q_targ - alpha * logp_next
     y = jax.lax.stop_gradient(batch.reward + hparams.gamma * not_done * q_targ)
 
-    k = cfg.num_random
-    rand_a = jax.random.uniform(k_rand, (k, b, spec.action_dim), minval=-1.0, maxval=1.0)
-    curr_a, curr_logp = tanh_gaussian_sample(k_curr, mu, std, (k,))
-    nrep_a, nrep_logp = tanh_gaussian_sample(k_nrep, mu_n, std_n, (k,))
+    rand_a, (curr_a, curr_logp), (nrep_a, nrep_logp) = conservative_actions(
+        (k_rand, k_curr, k_nrep), mu, std, mu_n, std_n, cfg.num_random)
     next_eval_obs = batch.next_obs if cfg.next_actions_at == "next_obs" else batch.obs
 
     def critic_loss_fn(critic):
