@@ -114,6 +114,25 @@ def test_write_tidy_of_a_folder_reads_back(tmp_path):
     assert frame.groupby(["stage", "epoch", "run"]).size().max() == 1 and frame["return"].notna().sum() == 4
 
 
+def test_metrics_parquet_holds_the_csvs_table(tmp_path):
+    pd = pytest.importorskip("pandas")
+    pytest.importorskip("pyarrow")  # in the lock: the dev extra's parquet
+    rows = [{"stage": "finetune", "epoch": 0, "run": 0, "method": "UPQ b=0.1", "beta": 0.1, "return": 3.5,
+             "wall_s": 0.0},
+            {"stage": "finetune", "epoch": 1, "run": 0, "method": "UPQ b=0.1", "beta": 0.1, "critic_loss": 0.25,
+             "return": None, "wall_s": 2.0},
+            {"stage": "pretrain", "epoch": 1, "run": 1, "method": "CQL", "beta": None, "critic_loss": 1.5,
+             "wall_s": 1.0}]
+    assert tracking.parquet_engine() == "pyarrow"
+    assert tracking.write_tidy(tmp_path, rows) == [tmp_path / "metrics.csv", tmp_path / "metrics.parquet"]
+    parquet, csv_frame = pd.read_parquet(tmp_path / "metrics.parquet"), pd.read_csv(tmp_path / "metrics.csv")
+    assert list(parquet.columns) == list(csv_frame.columns) == tracking.columns(rows)
+    pd.testing.assert_frame_equal(parquet, csv_frame, check_dtype=False)
+    assert parquet["return"].isna().tolist() == [False, True, True] and parquet.loc[1, "critic_loss"] == 0.25
+    assert not list(tmp_path.glob(".*.tmp"))  # written atomically: no temporary file left
+    assert tracking.write_tidy(tmp_path, rows, parquet=False) == [tmp_path / "metrics.csv"]
+
+
 def test_the_csv_logger_appends_and_survives_a_resume(tmp_path, monkeypatch):
     """The csv logger's file, through an interrupted and resumed stage, is the table of the
     folder's metrics.jsonl; epochs whose columns are known are appended, not rewritten."""
