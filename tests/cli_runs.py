@@ -38,25 +38,25 @@ class MachineLost(Exception):
     """Stands for the process dying mid-epoch (no handler runs, nothing is saved)."""
 
 
-def interrupt_then_resume(module, args, monkeypatch, capsys, how):
-    """Run `args` with every epoch function from `module.make_epoch_fn` stopping on the 3rd
-    epoch call overall, then run `args` again. how: "kill" (the process dies in epoch 3: the
-    run resumes from its last periodic checkpoint) or "ctrl-c" (SIGINT in epoch 3: the run
-    checkpoints epoch 2, says so in one line and exits 130)."""
-    real, calls = module.make_epoch_fn, []
+def interrupt_then_resume(module, args, monkeypatch, capsys, how, factory="make_epoch_fn", at=3):
+    """Run `args` with every program from `module.<factory>` (default make_epoch_fn) stopping on
+    its `at`-th call overall (by default: in epoch 3), then run `args` again. how: "kill" (the
+    process dies in epoch 3: the run resumes from its last periodic checkpoint) or "ctrl-c"
+    (SIGINT in epoch 3: the run checkpoints epoch 2, says so in one line and exits 130)."""
+    real, calls = getattr(module, factory), []
 
     def flaky(*a, **k):
         fn = real(*a, **k)
 
         def wrapped(*args):
             calls.append(1)
-            if len(calls) == 3:
+            if len(calls) == at:
                 raise MachineLost if how == "kill" else KeyboardInterrupt
             return fn(*args)
 
         return wrapped
 
-    monkeypatch.setattr(module, "make_epoch_fn", flaky)
+    monkeypatch.setattr(module, factory, flaky)
     if how == "kill":
         with pytest.raises(MachineLost):
             cli.main(args)
@@ -66,5 +66,5 @@ def interrupt_then_resume(module, args, monkeypatch, capsys, how):
         assert rc == 130 and len(err) == 1, cap.err
         assert re.search(r"^stopped: \w+: interrupted after 2 of \d+ epochs; last checkpoint: \S+/ckpt/2; run the "
                          r"same command again to resume$", err[0]), err[0]
-    monkeypatch.setattr(module, "make_epoch_fn", real)
+    monkeypatch.setattr(module, factory, real)
     return run(args, capsys)

@@ -124,6 +124,39 @@ def test_interrupted_finetune_resumes_to_same_metrics(tmp_path, hopper_file, mon
 
 
 @pytest.mark.slow
+@pytest.mark.parametrize("how", ["kill", "ctrl-c"])
+def test_the_staggered_schedule_writes_the_sequential_rows_and_resumes(tmp_path, hopper_file, monkeypatch, capsys,
+                                                                       how):
+    """--finetune.schedule staggered (the runs in two halves half an epoch apart) writes the
+    rows of the sequential schedule, and a run cut in epoch 3 (the 5th call of its program) and
+    resumed writes them too."""
+    from upq_jax.training import finetune as F
+
+    base = ["finetune", "--task", "hopper-medium", "--preset", "test", "--data.dataset", str(hopper_file),
+            "--no-progress", "--finetune.epochs", "4", "--finetune.updates-per-epoch", "50",
+            "--finetune.ckpt-every", "1" if how == "kill" else "10"]
+    assert run(base + ["--out", str(tmp_path / "sequential")])[0] == 0
+    staggered = base + ["--finetune.schedule", "staggered"]
+    rc, cap = run(staggered + ["--out", str(tmp_path / "staggered")], capsys)
+    assert rc == 0 and "staggered: two halves of the runs half an epoch apart" in cap.out, cap.out
+    rc, cap = interrupt_then_resume(F, staggered + ["--out", str(tmp_path / "resumed")], monkeypatch, capsys, how,
+                                    factory="make_beside_fn", at=5)
+    assert rc == 0 and "resuming" in cap.out
+    rows = {k: [json.loads(x) for x in (tmp_path / k / "finetune" / "metrics.jsonl").read_text().splitlines()]
+            for k in ("sequential", "staggered", "resumed")}
+    assert [r["epoch"] for r in rows["staggered"]] == [0, 1, 2, 3, 4] and all("return" in r for r in rows["staggered"])
+    for a, b, c in zip(rows["sequential"], rows["staggered"], rows["resumed"], strict=True):
+        assert set(a) == set(b) == set(c) and b["return"] == c["return"]
+        assert b.get("critic_loss") == c.get("critic_loss")
+        assert a["eval_env_steps"] == b["eval_env_steps"] and a.get("env_steps") == b.get("env_steps")
+        np.testing.assert_allclose(a["return"], b["return"], rtol=1e-5)
+        np.testing.assert_allclose(a.get("critic_loss", 0.0), b.get("critic_loss", 0.0), rtol=1e-5)
+        assert a.get("train_episodes") == b.get("train_episodes") == c.get("train_episodes")
+    config = json.loads((tmp_path / "staggered" / "config.json").read_text())
+    assert config["finetune"]["schedule"] == "staggered"
+
+
+@pytest.mark.slow
 def test_finetune_eval_sites_give_the_same_rows(tmp_path, hopper_file, capsys):
     """--finetune.eval-on collect, train (beside the updates) and host (a CPU worker thread
     beside training): same training metrics, same returns; switching it does not invalidate
@@ -245,6 +278,10 @@ def test_pretrain_eval_on_host_gives_the_rows_of_device_eval(tmp_path, hopper_fi
         (["run", "--preset", "test", "--pretrain.n-agents", "0"], "--pretrain.n-agents must be >= 1, got 0"),
         (["run", "--preset", "test", "--finetune.gamma", "1.0"], "--finetune.gamma must be in [0, 1), got 1.0"),
         (["data", "hopper-medium", "--size", "0"], "--data.size must be >= 1"),
+        (["run", "--preset", "test", "--finetune.schedule", "staggered", "--finetune.betas", "0"],
+         "--finetune.schedule staggered pairs the runs: it needs an even number of runs, got 1"),
+        (["run", "--preset", "test", "--finetune.schedule", "staggered"],
+         "(50) must not exceed --finetune.updates-per-epoch (20)"),
     ],
 )
 def test_user_errors_are_one_line(args, message, capsys):

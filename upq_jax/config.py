@@ -175,6 +175,11 @@ class FinetuneConfig:
     accelerator with the mujoco backend, else collect (see `pipeline.eval_site`)"""
     ckpt_every: int = 10
     """checkpoint after every k epochs and the last"""
+    schedule: Literal["sequential", "staggered"] = "sequential"
+    """sequential: every run collects an epoch, then trains on it, all at once; staggered: the
+    runs in two halves half an epoch apart, one half's collection (its physics on the host)
+    beside the other half's updates, each run's sequence unchanged (an even number of runs, one
+    device, evaluation in the training scan; upq_jax.training.stagger)"""
     backend: Backend = DEFAULT_BACKEND
     """environment backend for collection and evaluation"""
     seed: int = 0
@@ -236,6 +241,25 @@ def validate(section: str, cfg) -> None:
             raise ValueError(f"{flag} must be {rule[1]}, got {value!r}")
 
 
+def check_schedule(cfg: FinetuneConfig) -> None:
+    """One-line ValueError where the fine-tuning schedule cannot run these settings."""
+    if cfg.schedule not in ("sequential", "staggered"):
+        raise ValueError(f"--finetune.schedule must be sequential or staggered, got {cfg.schedule!r}")
+    if cfg.schedule == "sequential":
+        return
+    runs = cfg.seeds * len(cfg.betas)
+    if runs % 2:
+        raise ValueError(f"--finetune.schedule staggered pairs the runs: it needs an even number of runs, got {runs} "
+                         f"({cfg.seeds} seeds x {len(cfg.betas)} betas); use --finetune.schedule sequential")
+    if cfg.eval_on in ("collect", "host"):
+        raise ValueError(f"--finetune.schedule staggered evaluates in the training scan: --finetune.eval-on must be "
+                         f"auto or train, got {cfg.eval_on}")
+    if cfg.env_steps_per_epoch > cfg.updates_per_epoch:
+        raise ValueError(f"--finetune.schedule staggered collects beside the updates: --finetune.env-steps-per-epoch "
+                         f"({cfg.env_steps_per_epoch}) must not exceed --finetune.updates-per-epoch "
+                         f"({cfg.updates_per_epoch})")
+
+
 def to_dict(cfg) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
 
@@ -244,11 +268,16 @@ UNHASHED = ("eval_on", "ckpt_every")
 """fields that change neither the learning nor any stored result's meaning: a stage resumes
 under a new value (the fingerprint ignores them)"""
 
+HASHED_UNLESS_DEFAULT = {"schedule": "sequential"}
+"""fields added after stages existed, hashed only where they differ from these values, so a
+stage made before keeps its fingerprint (the schedule changes what a checkpoint holds)"""
+
 
 def fingerprint(*parts) -> str:
     """A short stable hash of configs and plain values (what makes a cached stage reusable)."""
     def hashed(p):
-        return {k: v for k, v in to_dict(p).items() if k not in UNHASHED}
+        return {k: v for k, v in to_dict(p).items()
+                if k not in UNHASHED and (k not in HASHED_UNLESS_DEFAULT or v != HASHED_UNLESS_DEFAULT[k])}
 
     blob = json.dumps([hashed(p) if dataclasses.is_dataclass(p) else p for p in parts],
                       sort_keys=True, default=str)

@@ -31,7 +31,8 @@ def eval_site(cfg: C.PretrainConfig | C.FinetuneConfig) -> str:
     fine-tuning it is the training scan for sweeps of `TRAIN_EVAL_MIN_RUNS` runs or more beside
     an accelerator with the C MuJoCo backend (the evaluation's physics then overlaps the
     updates), else the collection scan (also on a CPU-only machine, whose cores the physics and
-    the update share). The host site is available on request."""
+    the update share); the staggered schedule's is the training scan. The host site is available
+    on request."""
     finetune = isinstance(cfg, C.FinetuneConfig)
     stage, inline = ("finetune", "collect") if finetune else ("pretrain", "device")
     try:
@@ -47,6 +48,8 @@ def eval_site(cfg: C.PretrainConfig | C.FinetuneConfig) -> str:
                          f"add cpu to it or use --{stage}.eval-on {inline}")
     if cfg.eval_on != "auto":
         return cfg.eval_on
+    if finetune and cfg.schedule == "staggered":  # it evaluates in the training scan (config.check_schedule)
+        return "train"
     beside_accelerator = cfg.backend == "mujoco" and jax.default_backend() != "cpu"
     if finetune:
         return finetune_auto_site(len(cfg.betas) * cfg.seeds, beside_accelerator)

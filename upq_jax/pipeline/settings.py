@@ -28,4 +28,5 @@ class Stages:
     def __post_init__(self):
         for section in ("data", "pretrain", "finetune"):
             C.validate(section, getattr(self, section))
+        C.check_schedule(self.finetune)
         C.log_kinds(self.log)

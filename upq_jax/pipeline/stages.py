@@ -35,7 +35,7 @@ from upq_jax.pipeline.report import report
 from upq_jax.pipeline.settings import Stages
 from upq_jax.replay import density
 from upq_jax.training import finetune as F
-from upq_jax.training import pretrain, runner
+from upq_jax.training import pretrain, runner, stagger
 from upq_jax.training.evaluate import on_host
 from upq_jax.training.sharding import default_mesh
 
@@ -154,8 +154,13 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
     ])
     write_json(d / "stage.json", {"fingerprint": fp, "data": data, "runs": runs})
     mesh = default_mesh(len(runs))
+    staggered = cfg.schedule == "staggered"
+    if staggered:
+        stagger.check_runs(len(runs), mesh)
+        states = stagger.split(states)
     train_fn = F.make_epoch_fn(env, loop_cfg, mesh=mesh)
     train_eval_fn = F.make_epoch_fn(env, loop_cfg, mesh=mesh, evaluate=True)
+    staggered_epoch = stagger.make_epoch(env, loop_cfg, cfg.epochs)
     eval_fn = F.make_eval_fn(env, spec, cfg.final_eval_episodes, mesh=mesh)  # the final policy's
     env_name = parse_task(st.task)[0]
     where = f"{mesh.size} devices" if mesh is not None else f"1 {jax.default_backend()} device"
@@ -163,7 +168,8 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
         f"its random stream) x {cfg.epochs} epochs of {cfg.env_steps_per_epoch} env steps, "
         f"sampling={cfg.sampling}, backend={cfg.backend}, on {where}; evaluation on the "
         + {"host": "host CPU, beside training", "train": "training device, during training"}.get(
-            eval_on, "training device, during collection"))
+            eval_on, "training device, during collection")
+        + ("; staggered: two halves of the runs half an epoch apart" if staggered else ""))
 
     run_seeds = jax.numpy.asarray([r["seed"] for r in runs])
 
@@ -181,8 +187,12 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
     def epoch(states, e):
         # the policy after e epochs is evaluated while epoch e + 1 collects with it
         n_chunks = cfg.first_epoch_multiplier if e == 0 else 1
-        start_steps = states.env_steps
         due = e % cfg.eval_every == 0
+        if staggered:
+            states, m, start_steps, env_steps = staggered_epoch(states, hps, offline, e, n_chunks,
+                                                                eval_keys(e) if due else None)
+            return states, epoch_row(m, start_steps, env_steps)
+        start_steps = states.env_steps
         if due and worker is not None:
             pending = worker.submit(lambda a, k: np.asarray(F.host_eval(env, spec, cfg.eval_episodes, a, k)),
                                     states.agent.actor, eval_keys(e))
@@ -192,6 +202,11 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
             states, m = train_eval_fn(states, hps, offline, n_chunks, eval_keys(e))
         else:
             states, m = train_fn(states, hps, offline, n_chunks)
+        return states, epoch_row(m, start_steps, states.env_steps)
+
+    def epoch_row(m, start_steps, env_steps):
+        """An epoch's metrics [R] (and the evaluation of the policy it started from, after
+        `start_steps` [R] env steps) -> its metrics-row fields, after `env_steps` [R]."""
         m = {k: np.asarray(v) for k, v in m.items()}
         if "eval_return" in m:
             m["prior_eval"] = eval_row(m.pop("eval_return"), start_steps)
@@ -199,10 +214,11 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
         total = m.pop("train_return_sum")  # mean return of the episodes that ended this epoch
         m["train_return"] = np.array([t / k if k else None for t, k in zip(total, ep, strict=False)], dtype=object)
         m["train_episodes"] = ep
-        m["env_steps"] = np.asarray(states.env_steps)
-        return states, m
+        m["env_steps"] = np.asarray(env_steps)
+        return m
 
     def evaluate(states, e):
+        states = stagger.runs(states) if staggered else states
         return eval_row(eval_fn(states.agent.actor, eval_keys(e)), states.env_steps)
 
     ckpt = Checkpointer(d / "ckpt")
@@ -240,6 +256,8 @@ def run_all(st: Stages, upto: str = "report", ensemble: Path | None = None, log:
     """Run the stages in order up to `upto` ("data", "pretrain", "finetune" or "report")."""
     check_data(st)
     tracking.check_loggers(st.log)
+    if st.finetune.schedule == "staggered" and upto in ("finetune", "report"):  # before any stage runs
+        stagger.check_runs(len(run_grid(st.finetune)), default_mesh(len(run_grid(st.finetune))))
     prepare_out(st)
     dataset, info = stage_data(st, log)
     if upto == "data":

@@ -145,12 +145,7 @@ def collect(state: FinetuneState, offline: Transition, env, loop: LoopConfig, ev
     def body(carry, xs):
         env_state, acc = carry
         t, k = xs
-        # the collection's forward sees its own rows only, so its actions (and the run) do not
-        # depend on how many evaluation envs step beside it (XLA's CPU GEMMs round by shape)
-        mu_e, std_e = ensemble_policy(spec.actor_apply, actor, env_state.obs[:n])
-        action, _ = tanh_gaussian_sample(k, mu_e, std_e)
-        if loop.quantize_actions:  # an explicit rounding: XLA may drop a float32 -> float16 -> float32 pair
-            action = jax.lax.reduce_precision(action, exponent_bits=5, mantissa_bits=10)
+        action = _collection_action(spec, actor, env_state.obs[:n], k, loop)
         if n_eval:  # tanh(mu_E), the evaluation policy
             action = jnp.concatenate([action, deterministic_ensemble_action(spec.actor_apply, actor,
                                                                             env_state.obs[n:])])
@@ -172,14 +167,33 @@ def collect(state: FinetuneState, offline: Transition, env, loop: LoopConfig, ev
     xs = (jnp.arange(length), jax.random.split(k_collect, length))
     (env_state, acc), (tr, done, last_ret, after) = jax.lax.scan(body, (env_state, acc), xs)
     tr, done, last_ret, after = jax.tree.map(lambda x: x[: loop.env_steps], (tr, done, last_ret, after))
-    rep = replay.add(state.replay.replace(offline=offline), _flatten_steps(tr))
-    stats = {"train_episodes": jnp.sum(done), "train_return_sum": jnp.sum(jnp.where(done, last_ret, 0.0))}
+    new_state, stats = _end_collection(state, offline, loop, key, jax.tree.map(lambda x: x[:n], env_state),
+                                       tr, done, last_ret)
     if loop.record_starts:  # the state before each step: the first, then every step's successor
         stats["starts"] = jax.tree.map(lambda f, a: jnp.concatenate([f[None], a[:-1]]), first, after)
     if n_eval:
         stats["eval_return"] = acc[1]
-    new_state = state.replace(replay=rep.replace(offline=None), env=jax.tree.map(lambda x: x[:n], env_state),
-                              key=key, env_steps=state.env_steps + loop.env_steps * loop.num_envs)
+    return new_state, stats
+
+
+def _collection_action(spec, actor, obs, key, loop: LoopConfig):
+    """The stochastic ensemble policy's actions [E, A] for the collection envs' obs [E, O]."""
+    # the collection's forward sees its own rows only, so its actions (and the run) do not
+    # depend on how many evaluation envs step beside it (XLA's CPU GEMMs round by shape)
+    mu_e, std_e = ensemble_policy(spec.actor_apply, actor, obs)
+    action, _ = tanh_gaussian_sample(key, mu_e, std_e)
+    if loop.quantize_actions:  # an explicit rounding: XLA may drop a float32 -> float16 -> float32 pair
+        action = jax.lax.reduce_precision(action, exponent_bits=5, mantissa_bits=10)
+    return action
+
+
+def _end_collection(state: FinetuneState, offline, loop: LoopConfig, key, env_state, tr, done, last_ret):
+    """A collection's steps (Transitions [T, E], done [T, E], the latest finished episodes'
+    returns [T, E]) into the ring: (the state after it, its episode stats)."""
+    rep = replay.add(state.replay.replace(offline=offline), _flatten_steps(tr))
+    stats = {"train_episodes": jnp.sum(done), "train_return_sum": jnp.sum(jnp.where(done, last_ret, 0.0))}
+    new_state = state.replace(replay=rep.replace(offline=None), env=env_state, key=key,
+                              env_steps=state.env_steps + loop.env_steps * loop.num_envs)
     return new_state, stats
 
 
@@ -212,6 +226,29 @@ def train(state: FinetuneState, hp: FinetuneHParams, offline: Transition, n_chun
     beside the update on the accelerator; the episodes' steps beyond `loop.updates` follow the
     training. Training is the same with or without. metrics["eval_return"] [E].
     """
+    new_state, metrics, _ = _train(state, hp, offline, n_chunks, loop, env, eval_key)
+    return new_state, metrics
+
+
+def train_beside_collection(state: FinetuneState, hp: FinetuneHParams, collector: FinetuneState,
+                            offline: Transition, n_chunks, loop: LoopConfig, env, eval_key=None):
+    """`train(state, ...)` and `collect(collector, ...)` of another run in one program: each of
+    the first chunk's first `loop.env_steps` updates begins one step of the collector's envs
+    (with `eval_key`, also of this run's evaluation envs, as `train` plays them) before the
+    update and ends it after, so the host's physics of the collection runs beside the updates.
+    Each state comes out as `train` and `collect` (without evaluation) would make it. Needs
+    loop.env_steps <= loop.updates. -> (state, metrics, collector, the collection's stats)."""
+    if loop.env_steps > loop.updates:
+        raise ValueError(f"a collection beside the updates needs env_steps <= updates, got {loop.env_steps} > "
+                         f"{loop.updates}")
+    if loop.reset_each_epoch or loop.record_starts:
+        raise ValueError("a collection beside the updates supports neither reset_each_epoch nor record_starts")
+    return _train(state, hp, offline, n_chunks, loop, env, eval_key, collector)
+
+
+def _train(state, hp, offline, n_chunks, loop: LoopConfig, env=None, eval_key=None, collector=None):
+    """`train`, and with a `collector` `train_beside_collection`: (state, metrics, None or
+    (collector, stats))."""
     key, k_train = jax.random.split(state.key)
     rep = state.replay.replace(offline=offline)
     step = lambda c, k: _train_step(c, k, hp, loop)  # noqa: E731
@@ -226,36 +263,71 @@ def train(state: FinetuneState, hp: FinetuneHParams, offline: Transition, n_chun
     inner = (state.agent, state.density, rep)
     shapes = jax.eval_shape(lambda c, k: step(c, k)[1], inner, k_train)
     zeros = jax.tree.map(lambda s: jnp.zeros(s.shape, jnp.float32), shapes)
-    metrics = {}
-    if eval_key is None:
+    metrics, collected = {}, None
+    if eval_key is None and collector is None:
         (agent, dens, rep), sums = jax.lax.fori_loop(0, n_chunks, chunk, (inner, zeros))
     else:
         spec, actor = state.agent.config.spec, state.agent.actor
         act = lambda a, obs: deterministic_ensemble_action(spec.actor_apply, a, obs)  # noqa: E731
+        n = loop.num_envs
 
-        def step_beside_eval(carry, k):
-            inner, rollout = carry
-            pending = env.step_begin(rollout[0], act(actor, rollout[0].obs), rollout[3])
+        def step_beside_env(carry, xs):
+            inner, rollout, c_env = carry
+            k, t, k_c = xs
+            envs, actions, active = [], [], []
+            if collector is not None:
+                envs.append(c_env)
+                actions.append(_collection_action(spec, collector.agent.actor, c_env.obs, k_c, loop))
+                active.append(jnp.broadcast_to(t < loop.env_steps, (n,)))
+            if rollout is not None:
+                envs.append(rollout[0])
+                actions.append(act(actor, rollout[0].obs))
+                active.append(rollout[3])
+            if len(envs) == 1:
+                pending = env.step_begin(envs[0], actions[0], active[0])
+            else:
+                pending = env.step_begin(pytree.concat(*envs), jnp.concatenate(actions), jnp.concatenate(active))
             pending, inner = jax.lax.optimization_barrier((pending, inner))  # the physics starts first
             inner, m = step(inner, k)
             pending, inner = jax.lax.optimization_barrier((pending, inner))  # and is awaited after
-            return (inner, rollout_tally(rollout, *env.step_end(pending))), m
+            new_env, tr = env.step_end(pending)
+            out = ()
+            if collector is not None:
+                c_env, c_tr = jax.tree.map(lambda x: x[:n], (new_env, tr))
+                out = (c_tr, c_tr.terminated | c_tr.truncated, c_env.last_return)
+                new_env, tr = jax.tree.map(lambda x: x[n:], (new_env, tr))
+            if rollout is not None:
+                rollout = rollout_tally(rollout, new_env, tr)
+            return (inner, rollout, c_env), (m, out)
 
-        beside = min(loop.updates, env.max_episode_steps)
+        beside = min(loop.updates, env.max_episode_steps) if eval_key is not None else 0
+        if collector is not None:
+            beside = max(beside, loop.env_steps)
+            c_key, k_collect = jax.random.split(collector.key)
+            c_keys = jax.random.split(k_collect, loop.env_steps)  # collect's keys; held envs' after
+            c_keys = jnp.concatenate([c_keys, jnp.broadcast_to(c_keys[-1:], (beside - loop.env_steps,))])
+        else:
+            c_keys = jnp.zeros((beside,), jnp.int32)  # unused
         keys = keys_of(0)
-        rollout = rollout_init(env.reset(eval_key, loop.eval_episodes))
-        (inner, rollout), m = jax.lax.scan(step_beside_eval, (inner, rollout), keys[:beside])
+        rollout = rollout_init(env.reset(eval_key, loop.eval_episodes)) if eval_key is not None else None
+        c_env = collector.env if collector is not None else None
+        xs = (keys[:beside], jnp.arange(beside), c_keys)
+        (inner, rollout, c_env), (m, out) = jax.lax.scan(step_beside_env, (inner, rollout, c_env), xs)
         if beside < loop.updates:
             inner, rest = jax.lax.scan(step, inner, keys[beside:])
             m = jax.tree.map(lambda a, b: jnp.concatenate([a, b]), m, rest)
         (agent, dens, rep), sums = jax.lax.fori_loop(1, n_chunks, chunk, (inner, add(zeros, m)))
-        rollout = rollout_steps(env, act, actor, rollout, env.max_episode_steps - beside)
-        metrics["eval_return"] = rollout[1]
+        if rollout is not None:
+            rollout = rollout_steps(env, act, actor, rollout, max(env.max_episode_steps - beside, 0))
+            metrics["eval_return"] = rollout[1]
+        if collector is not None:
+            tr, done, last_ret = jax.tree.map(lambda x: x[: loop.env_steps], out)
+            collected = _end_collection(collector, offline, loop, c_key, c_env, tr, done, last_ret)
     metrics.update(jax.tree.map(lambda s: s / n_chunks, sums))
     if loop.uses_density:
         metrics["online_mass_fraction"] = replay.online_mass_fraction(rep)
     new_state = state.replace(agent=agent, density=dens, replay=rep.replace(offline=None), key=key)
-    return new_state, metrics
+    return new_state, metrics, collected
 
 
 @functools.lru_cache(maxsize=32)
@@ -291,6 +363,22 @@ def make_epoch_fn(env, loop: LoopConfig, phase: str = "epoch", mesh=None, evalua
     if mesh is not None:
         fn = shard_runs(fn, mesh, (True, True, False, False, True)[: len(axes)], n_out=2)
     return jax.jit(fn)
+
+
+@functools.lru_cache(maxsize=32)
+def make_beside_fn(env, loop: LoopConfig, evaluate: bool = False):
+    """jitted ``(states [P], hparams [P], collectors [P], offline, n_chunks[, eval_keys [P]]) ->
+    (states, metrics [P], collectors, stats [P])``: `train_beside_collection` vmapped over P
+    pairs of runs, run i training beside the collection of collector i (one device). With
+    `evaluate`, metrics["eval_return"] [P, E] as `make_epoch_fn`'s."""
+
+    def pair(state, hp, collector, offline, n_chunks, eval_key=None):
+        state, metrics, (collector, stats) = train_beside_collection(state, hp, collector, offline, n_chunks, loop,
+                                                                     env, eval_key)
+        return state, metrics, collector, stats
+
+    axes = (0, 0, 0, None, None, 0) if evaluate else (0, 0, 0, None, None)
+    return jax.jit(jax.vmap(pair, in_axes=axes))
 
 
 @functools.lru_cache(maxsize=32)
