@@ -54,6 +54,7 @@ EVAL = ("test_evaluate.py",)
 DENS = ("test_density.py::test_loss_and_priorities_match_numpy",)
 PRIO = ("test_finetune.py::test_train_step_writes_density_priorities_of_the_net_before_its_update",)
 GATHER = ("test_replay.py::test_gather_and_modes_return_the_indexed_transitions",)
+STAGGER = ("test_stagger.py::test_staggered_epochs_make_the_sequential_runs",)
 MUTANTS = [
     # ---- agents/ensemble.py (Eq. 1-3)
     M("eval-mean-of-tanh", "swap", "agents/ensemble.py", "return jnp.tanh(jnp.mean(mu, axis=0))",
@@ -168,11 +169,21 @@ MUTANTS = [
     M("priorities-written-to-other-indices", "swap", "training/finetune.py",
       "rep = replay.set_priorities(rep, idx, prio)", "rep = replay.set_priorities(rep, idx[::-1], prio)", PRIO),
     M("collection-plays-the-mean-action", "drop", "training/finetune.py",
-      "action, _ = tanh_gaussian_sample(k, mu_e, std_e)", "action = jnp.tanh(mu_e)",
+      "action, _ = tanh_gaussian_sample(key, mu_e, std_e)", "action = jnp.tanh(mu_e)",
       ("test_finetune.py::test_sweep_equals_separate_runs",)),
     M("train-ignores-n-chunks", "constant", "training/finetune.py",
       "jax.lax.fori_loop(0, n_chunks, chunk, (inner, zeros))", "jax.lax.fori_loop(0, 1, chunk, (inner, zeros))",
       ("test_finetune.py::test_sweep_equals_separate_runs",)),
+    # ---- training/stagger.py (the staggered schedule) and the collection beside the updates
+    M("beside-collects-with-the-trainers-policy", "swap", "training/finetune.py",
+      "actions.append(_collection_action(spec, collector.agent.actor, c_env.obs, k_c, loop))",
+      "actions.append(_collection_action(spec, actor, c_env.obs, k_c, loop))", STAGGER),
+    M("staggered-halves-swap-evaluation-keys", "swap", "training/stagger.py",
+      "keys_a, keys_b = ((k,) for k in halves(eval_keys))", "keys_b, keys_a = ((k,) for k in halves(eval_keys))",
+      STAGGER),
+    M("staggered-collection-ahead-forgotten", "state", "training/stagger.py",
+      "a, b, stats_a = state.a, state.b, state.ahead",
+      "a, b, stats_a = state.a, state.b, jax.tree.map(jnp.zeros_like, state.ahead)", STAGGER),
     M("first-epoch-multiplier-dropped", "drop", "pipeline/stages.py",
       "n_chunks = cfg.first_epoch_multiplier if e == 0 else 1", "n_chunks = 1",
       ("test_pipeline.py::test_finetune_stage_runs_the_first_epoch_first_epoch_multiplier_times",
