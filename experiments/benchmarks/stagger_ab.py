@@ -68,6 +68,8 @@ def main(argv=None) -> int:
     p.add_argument("--small", action="store_true", help="CPU sizes: 100 updates / env steps, 10k dataset")
     p.add_argument("--env", default="hopper", choices=("hopper", "walker2d", "halfcheetah"))
     p.add_argument("--runs", type=int, default=16, help="the sweep's runs (even)")
+    p.add_argument("--no-first", dest="first", action="store_false",
+                   help="leave out the first epochs (and the 200-epoch minutes)")
     a = p.parse_args(argv)
     if a.runs < 2 or a.runs % 2:
         p.error(f"--runs must be even and at least 2, got {a.runs}")
@@ -83,13 +85,14 @@ def main(argv=None) -> int:
         for key, (_, fn, _) in cases.items():
             times[key].append(seconds(fn))
         print(f"round {r + 1}: " + ", ".join(f"{k[0]} R={k[1]} {v[-1]:.3f} s" for k, v in times.items()), flush=True)
-    first = {key: seconds(first) for key, (_, _, first) in cases.items()}
+    first = {key: seconds(first) if a.first else None for key, (_, _, first) in cases.items()}
     rows = []
     for (schedule, n), (site, _, _) in cases.items():
         med = statistics.median(times[(schedule, n)])
         rows.append({"schedule": schedule, "runs": n, "seconds_per_epoch": med, "times": times[(schedule, n)],
                      "compile_s": compile_s[(schedule, n)], "first_epoch_s": first[(schedule, n)],
-                     "minutes_200_epochs": ((EPOCHS - 1) * med + first[(schedule, n)]) / 60, "eval_site": site,
+                     "minutes_200_epochs": None if first[(schedule, n)] is None
+                     else ((EPOCHS - 1) * med + first[(schedule, n)]) / 60, "eval_site": site,
                      "env": a.env, "env_steps": steps, "updates": steps, "eval_episodes": episodes})
     one = rows[0]["seconds_per_epoch"]
     for row in rows[1:]:
