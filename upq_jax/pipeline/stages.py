@@ -160,7 +160,7 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
         states = stagger.split(states)
     train_fn = F.make_epoch_fn(env, loop_cfg, mesh=mesh)
     train_eval_fn = F.make_epoch_fn(env, loop_cfg, mesh=mesh, evaluate=True)
-    staggered_epoch = stagger.make_epoch(env, loop_cfg, cfg.epochs)
+    staggered_epoch = stagger.make_epoch(env, loop_cfg, cfg.epochs) if staggered else None
     eval_fn = F.make_eval_fn(env, spec, cfg.final_eval_episodes, mesh=mesh)  # the final policy's
     env_name = parse_task(st.task)[0]
     where = f"{mesh.size} devices" if mesh is not None else f"1 {jax.default_backend()} device"

@@ -10,7 +10,8 @@ collect an epoch of experience, then train on it. The evaluation of the policy a
 from can ride along in its collection scan (`make_epoch_fn(..., evaluate=True)`) or in its
 training scan (`LoopConfig.eval_in="train"`: the C MuJoCo backend's physics then runs on the
 host while the accelerator updates), or run on the host CPU while the accelerator trains
-(`host_eval`, C MuJoCo backend).
+(`host_eval`, C MuJoCo backend). `train_beside_collection` (`make_beside_fn`) trains one run
+while another collects, in the same way: the staggered schedule of `upq_jax.training.stagger`.
 
 The offline dataset is not part of the per-run state: it is passed to the epoch once and
 shared (unbatched) by every run, so a sweep holds one copy of it.
