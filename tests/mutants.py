@@ -116,8 +116,8 @@ MUTANTS = [
     M("cql-lagrange-sign", "sign", "agents/cql.py", "lambda lap: -0.5 * jnp.sum(", "lambda lap: 0.5 * jnp.sum(",
       ("test_updates_numpy.py::test_lagrange_multiplier_rises_above_the_threshold_and_falls_below",)),
     M("cql-next-actions-from-pi-at-s", "state", "agents/cql.py",
-      "nrep_a, nrep_logp = tanh_gaussian_sample(k_nrep, mu_n, std_n, (k,))",
-      "nrep_a, nrep_logp = tanh_gaussian_sample(k_nrep, mu, std, (k,))", CQL),
+      "tanh_gaussian_sample(k_next, mu_next, std_next, (num_random,))",
+      "tanh_gaussian_sample(k_next, mu, std, (num_random,))", CQL),
     M("cql-without-min-q-weight", "drop", "agents/cql.py", "penalty = hparams.min_q_weight * gap  # [2]",
       "penalty = gap  # [2]", CQL),
     # ---- shared primitives the updates use
