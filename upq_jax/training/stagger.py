@@ -32,9 +32,9 @@ from upq_jax.training import finetune as F
 
 @struct.dataclass
 class Staggered:
-    """A sweep between epochs: a (A, all runs' first e epochs done and epoch e collected), b
-    (B, its first e epochs done) and ahead (the stats of A's collection of epoch e; zeros
-    before epoch 0)."""
+    """A sweep before its epoch e: a, half A with its first e epochs done and epoch e collected
+    (nothing collected before epoch 0); b, half B with its first e epochs done; ahead, the
+    episode stats of A's collection of epoch e (zeros before epoch 0)."""
 
     a: F.FinetuneState
     b: F.FinetuneState
