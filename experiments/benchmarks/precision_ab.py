@@ -25,12 +25,11 @@ import jax
 from upq_jax.agents import cql
 from upq_jax.bench import record_header
 from upq_jax.bench.common import random_dataset
-from upq_jax.bench.training import finetune_inputs
+from upq_jax.bench.training import finetune_epoch_case
 from upq_jax.checkpoint import write_json
 from upq_jax.envs import make_env
 from upq_jax.networks import PRECISIONS, AgentSpec
 from upq_jax.pipeline.placement import finetune_auto_site
-from upq_jax.training import finetune as F
 from upq_jax.training import pretrain
 
 
@@ -54,11 +53,7 @@ def cql_case(precision: str, size: int, steps: int):
 def finetune_case(precision: str, runs: int, size: int, steps: int, episodes: int):
     """(evaluation site, an epoch, a first epoch of 10 update chunks)."""
     site = finetune_auto_site(runs, beside_accelerator=jax.default_backend() != "cpu")  # C MuJoCo env
-    loop = F.LoopConfig(env_steps=steps, updates=steps, eval_episodes=episodes, eval_in=site)
-    env, _, offline, states, hps = finetune_inputs(runs, loop, size=size, precision=precision)
-    fn = F.make_epoch_fn(env, loop, "epoch", evaluate=True)
-    eval_keys = jax.random.split(jax.random.key(3), runs)
-    return site, (lambda: fn(states, hps, offline, 1, eval_keys)), (lambda: fn(states, hps, offline, 10, eval_keys))
+    return site, *finetune_epoch_case(runs, site, size=size, steps=steps, episodes=episodes, precision=precision)
 
 
 def main(argv=None) -> int:

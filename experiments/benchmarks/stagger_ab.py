@@ -25,7 +25,7 @@ from pathlib import Path
 import jax
 
 from upq_jax.bench import record_header
-from upq_jax.bench.training import finetune_inputs
+from upq_jax.bench.training import finetune_epoch_case, finetune_inputs
 from upq_jax.checkpoint import write_json
 from upq_jax.pipeline.placement import finetune_auto_site
 from upq_jax.training import finetune as F
@@ -43,11 +43,7 @@ def seconds(fn) -> float:
 def sequential_case(runs: int, env_name: str, size: int, steps: int, episodes: int):
     """(evaluation site, an epoch, a first epoch of 10 update chunks)."""
     site = finetune_auto_site(runs, beside_accelerator=jax.default_backend() != "cpu")
-    loop = F.LoopConfig(env_steps=steps, updates=steps, eval_episodes=episodes, eval_in=site)
-    env, _, offline, states, hps = finetune_inputs(runs, loop, env_name=env_name, size=size)
-    fn = F.make_epoch_fn(env, loop, "epoch", evaluate=True)
-    keys = jax.random.split(jax.random.key(3), runs)
-    return site, (lambda: fn(states, hps, offline, 1, keys)), (lambda: fn(states, hps, offline, 10, keys))
+    return site, *finetune_epoch_case(runs, site, env_name, size, steps, episodes)
 
 
 def staggered_case(runs: int, env_name: str, size: int, steps: int, episodes: int):

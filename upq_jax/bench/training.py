@@ -107,6 +107,18 @@ def finetune_inputs(runs: int, loop, env_name: str = "hopper", backend: str = "m
     return env, spec, offline, states, hps
 
 
+def finetune_epoch_case(runs: int, site: str, env_name: str = "hopper", size: int = 1_000_000, steps: int = 1000,
+                        episodes: int = 5, precision: str = "default"):
+    """(an epoch, a first epoch of 10 update chunks) of a benchmark sweep of `runs` (see
+    `finetune_inputs`): `steps` env steps and updates, `episodes` evaluation episodes played at
+    `site` ("collect" or "train"); each a function to time."""
+    loop = F.LoopConfig(env_steps=steps, updates=steps, eval_episodes=episodes, eval_in=site)
+    env, _, offline, states, hps = finetune_inputs(runs, loop, env_name=env_name, size=size, precision=precision)
+    fn = F.make_epoch_fn(env, loop, "epoch", evaluate=True)
+    keys = jax.random.split(jax.random.key(3), runs)
+    return (lambda: fn(states, hps, offline, 1, keys)), (lambda: fn(states, hps, offline, 10, keys))
+
+
 def time_beside_host_eval(epoch_fn, host_eval, states, hps, offline, repeats: int) -> float:
     """Median seconds of one epoch with `host_eval()` running in a worker thread beside it, as
     the pipeline's eval_on "host" runs them (after `time_fn`'s untimed warm call)."""

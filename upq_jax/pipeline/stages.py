@@ -257,7 +257,8 @@ def run_all(st: Stages, upto: str = "report", ensemble: Path | None = None, log:
     check_data(st)
     tracking.check_loggers(st.log)
     if st.finetune.schedule == "staggered" and upto in ("finetune", "report"):  # before any stage runs
-        stagger.check_runs(len(run_grid(st.finetune)), default_mesh(len(run_grid(st.finetune))))
+        n_runs = len(run_grid(st.finetune))
+        stagger.check_runs(n_runs, default_mesh(n_runs))
     prepare_out(st)
     dataset, info = stage_data(st, log)
     if upto == "data":

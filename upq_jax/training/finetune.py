@@ -308,7 +308,7 @@ def _train(state, hp, offline, n_chunks, loop: LoopConfig, env=None, eval_key=No
             c_keys = jax.random.split(k_collect, loop.env_steps)  # collect's keys; held envs' after
             c_keys = jnp.concatenate([c_keys, jnp.broadcast_to(c_keys[-1:], (beside - loop.env_steps,))])
         else:
-            c_keys = jnp.zeros((beside,), jnp.int32)  # unused
+            c_keys = None  # no collection: an empty pytree in the scan's inputs
         keys = keys_of(0)
         rollout = rollout_init(env.reset(eval_key, loop.eval_episodes)) if eval_key is not None else None
         c_env = collector.env if collector is not None else None
