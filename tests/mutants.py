@@ -133,8 +133,11 @@ MUTANTS = [
       "dimension_numbers,\n" + " " * 39 + "preferred_element_type=jnp.bfloat16)",
       ("test_precision.py::test_bfloat16_rounds_the_matmul_operands_and_keeps_float32_elsewhere",)),
     M("bfloat16-activations-in-float32", "constant", "networks.py",
-      "(jnp.bfloat16, jax.lax.dot_general) if bf16_activations", "(None, jax.lax.dot_general) if bf16_activations",
-      ("test_precision.py::test_bfloat16_activations_keep_the_hidden_layers_in_bfloat16_and_the_output_in_float32",)),
+      '{"bfloat16-activations": jnp.bfloat16,', '{"bfloat16-activations": jnp.float32,',
+      ("test_precision.py::test_low_precision_activations_keep_the_hidden_layers_low_and_the_output_in_float32",)),
+    M("float16-weight-gradient-rounded", "constant", "networks.py",
+      "preferred_element_type=jnp.float32).astype(kernel.dtype)", "preferred_element_type=dtype).astype(kernel.dtype)",
+      ("test_precision.py::test_float16_activations_keep_weight_gradients_below_float16s_range",)),
     # ---- replay/density.py
     M("priority-temperature-inverted", "constant", "replay/density.py", "inv_t = 1.0 / hparams.temperature",
       "inv_t = hparams.temperature", DENS),

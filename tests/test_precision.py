@@ -1,8 +1,8 @@
 """The networks' matmul precisions (`upq_jax.networks`): the same parameters in every mode, float32
 against the float64 numpy reference, bfloat16 against one whose matmul operands are rounded to
 bfloat16 (products and sums exact, as float32 accumulation of bfloat16 products nearly is), and
-bfloat16-activations by the dtypes of its program's matmuls and against the reference to
-bfloat16's rounding."""
+bfloat16- / float16-activations by the dtypes of their programs' matmuls, against the reference to
+their rounding, and (float16) by weight gradients below float16's range."""
 
 import re
 from functools import partial
@@ -97,34 +97,60 @@ def _matmul_dtypes(fn, *args):
     return re.findall(pattern, text)
 
 
-def test_bfloat16_activations_keep_the_hidden_layers_in_bfloat16_and_the_output_in_float32():
-    spec = AgentSpec(OBS, ACT, HIDDEN, "bfloat16-activations")
+LOW = {"bfloat16-activations": ("bf16", 0.03), "float16-activations": ("f16", 0.004)}  # dtype, tolerance
+
+
+@pytest.mark.parametrize("precision", list(LOW))
+def test_low_precision_activations_keep_the_hidden_layers_low_and_the_output_in_float32(precision):
+    low, tol = LOW[precision]
+    spec = AgentSpec(OBS, ACT, HIDDEN, precision)
     actor, critic = _params(spec, 0)
     obs, act = _inputs()
-    hidden, output = ("bf16", "bf16", "bf16"), ("bf16", "bf16", "f32")
+    hidden, output = (low, low, low), (low, low, "f32")
     expected = [hidden] * len(HIDDEN) + [output]
     assert _matmul_dtypes(spec.actor_apply, actor, obs) == expected
     for copy_input in (False, True):
         assert _matmul_dtypes(lambda c, o, a: spec.critic_apply(c, o, a, copy_input), critic, obs, act) == expected
-    assert _matmul_dtypes(AgentSpec(OBS, ACT, HIDDEN, "bfloat16").actor_apply, actor, obs) == [output] * 3
+    bf16 = AgentSpec(OBS, ACT, HIDDEN, "bfloat16")
+    assert _matmul_dtypes(bf16.actor_apply, actor, obs) == [("bf16", "bf16", "f32")] * 3
 
     mu, log_std = spec.actor_apply(actor, obs)
     assert mu.dtype == log_std.dtype == jnp.float32
     ref_mu = npref.actor(npref.f64(actor), obs)[0]
     scale = np.max(np.abs(ref_mu))
-    np.testing.assert_allclose(mu, ref_mu, atol=0.03 * scale)
-    assert np.max(np.abs(mu - ref_mu)) > 1e-4 * scale  # the rounding is real
+    np.testing.assert_allclose(mu, ref_mu, atol=tol * scale)
+    assert np.max(np.abs(mu - ref_mu)) > 1e-5 * scale  # the rounding is real
     dq = np.ones((2, ROWS))
-    ref_q, ref_grads, _ = npref.twin_q_grad(npref.f64(critic), obs, act, dq)
-    q, grads = jax.value_and_grad(lambda c: jnp.sum(spec.critic_apply(c, obs, act, copy_input=True)))(critic)
-    np.testing.assert_allclose(q, ref_q.sum(), rtol=0.03)
-    for g, ref in zip(jax.tree.leaves(grads), jax.tree.leaves(ref_grads), strict=True):
-        assert g.dtype == jnp.float32
-        np.testing.assert_allclose(g, ref, atol=0.05 * np.max(np.abs(ref)))
+    ref_q, ref_grads, ref_da = npref.twin_q_grad(npref.f64(critic), obs, act, dq)
+    for copy_input in (False, True):
+        q, (grads, da) = jax.value_and_grad(lambda c, a: jnp.sum(spec.critic_apply(c, obs, a, copy_input)),
+                                            argnums=(0, 1))(critic, act)
+        np.testing.assert_allclose(q, ref_q.sum(), rtol=tol)
+        np.testing.assert_allclose(da, ref_da, atol=2 * tol * np.max(np.abs(ref_da)))
+        for g, ref in zip(jax.tree.leaves(grads), jax.tree.leaves(ref_grads), strict=True):
+            assert g.dtype == jnp.float32
+            np.testing.assert_allclose(g, ref, atol=2 * tol * np.max(np.abs(ref)))
+
+
+def test_float16_activations_keep_weight_gradients_below_float16s_range():
+    """An input feature of 1e-4 with gradients of 1e-4 per row gives its first-layer weights
+    gradients of about 1e-8, below float16's smallest subnormal (6e-8): they are float32 sums of
+    the float16 products, not float16 results (which would be 0)."""
+    spec = AgentSpec(OBS, ACT, HIDDEN, "float16-activations")
+    _, critic = _params(spec, 0)
+    obs, act = _inputs()
+    obs = obs.at[:, 0].multiply(1e-4)
+    dq = np.full((2, ROWS), 1e-4)
+    _, ref_grads, _ = npref.twin_q_grad(npref.f64(critic), obs, act, dq)
+    for copy_input in (False, True):
+        grads = jax.grad(lambda c: jnp.sum(1e-4 * spec.critic_apply(c, obs, act, copy_input)))(critic)
+        kernel, ref = (t["VmapMLP_0"]["Dense_0"]["kernel"][:, 0] for t in (grads, ref_grads))  # [2 heads, H]
+        assert np.max(np.abs(ref)) < 6e-8
+        np.testing.assert_allclose(kernel, ref, rtol=0.02, atol=0.01 * np.max(np.abs(ref)))
 
 
 def test_an_unknown_precision_is_refused_with_the_valid_ones():
-    valid = "default, float32, bfloat16, bfloat16-activations"
+    valid = "default, float32, bfloat16, bfloat16-activations, float16-activations"
     with pytest.raises(ValueError, match=f"unknown matmul precision 'fp8'; valid: {valid}$"):
         AgentSpec(OBS, ACT, HIDDEN, "fp8")
     with pytest.raises(ValueError, match="unknown matmul precision"):

@@ -99,8 +99,9 @@ class PretrainConfig:
     """critic learning rate"""
     precision: Precision = "default"
     """matmul precision of the networks: default (JAX's: TF32 on GPUs), float32, bfloat16
-    (bfloat16 products, float32 accumulation, parameters and optimiser states) or
-    bfloat16-activations (bfloat16 hidden layers too; upq_jax.networks)"""
+    (bfloat16 products, float32 accumulation, parameters and optimiser states),
+    bfloat16-activations or float16-activations (bfloat16 / float16 hidden layers too;
+    upq_jax.networks)"""
     eval_every: int = 50
     """evaluate the agents after every k epochs and the last"""
     eval_episodes: int = 10
@@ -156,8 +157,9 @@ class FinetuneConfig:
     """initial SAC temperature"""
     precision: Precision = "default"
     """matmul precision of the networks: default (JAX's: TF32 on GPUs), float32, bfloat16
-    (bfloat16 products, float32 accumulation, parameters and optimiser states) or
-    bfloat16-activations (bfloat16 hidden layers too; upq_jax.networks)"""
+    (bfloat16 products, float32 accumulation, parameters and optimiser states),
+    bfloat16-activations or float16-activations (bfloat16 / float16 hidden layers too;
+    upq_jax.networks)"""
     online_capacity: int | None = None
     """online ring size (default: every online step of the run)"""
     eval_every: int = 1

@@ -5,17 +5,23 @@ Parameters of an ensemble are these modules' parameters stacked on a leading mem
 
 Matmul precision (`Precision`): "default" is JAX's (TF32 on NVIDIA GPUs since Ampere, float32 on
 a CPU); "float32" asks for full float32 products; "bfloat16" multiplies bfloat16-rounded inputs
-and weights with float32 accumulation and a float32 result; "bfloat16-activations" also keeps
-the hidden layers' results in bfloat16 (their matmuls accumulate in float32, their bias and relu
-run on bfloat16 values), so the passes over the activations move half the bytes, and only the
-output layer's result is float32 again. Parameters, gradients, losses and optimiser states stay
-float32 in every mode, and so do the activations in the first three.
+and weights with float32 accumulation and a float32 result; "bfloat16-activations" and
+"float16-activations" also keep the hidden layers' results in bfloat16 / float16 (their matmuls
+accumulate in float32, their bias and relu run on the low-precision values), so the passes over
+the activations move half the bytes, and only the output layer's result is float32 again.
+float16 keeps 11 significant bits (TF32's) where bfloat16 keeps 8, within a range of about
+6e-5 to 65504 for normal numbers, so these two modes compute every weight and bias gradient in
+float32 from the low-precision activations and their gradients (`LowPrecisionDense`): only the
+per-row activations and their gradients are stored in low precision. Parameters, weight
+gradients, losses and optimiser states stay float32 in every mode, and so do the activations
+in the first three.
 """
 
 from __future__ import annotations
 
 import dataclasses
 from collections.abc import Sequence
+from functools import partial
 from typing import Literal
 
 import flax.linen as nn
@@ -25,21 +31,26 @@ import jax.numpy as jnp
 LOG_STD_MIN = -20.0
 LOG_STD_MAX = 2.0
 
-Precision = Literal["default", "float32", "bfloat16", "bfloat16-activations"]
-PRECISIONS = ("default", "float32", "bfloat16", "bfloat16-activations")
+Precision = Literal["default", "float32", "bfloat16", "bfloat16-activations", "float16-activations"]
+PRECISIONS = ("default", "float32", "bfloat16", "bfloat16-activations", "float16-activations")
+# the modes whose hidden layers' results are stored in a low-precision dtype
+LOW_PRECISION_ACTIVATIONS = {"bfloat16-activations": jnp.bfloat16, "float16-activations": jnp.float16}
 
 
 def dot_general_for(precision: Precision):
-    """The `jax.lax.dot_general` of a matmul precision (see the module docstring); in
-    "bfloat16-activations" that of its output layer, whose result is float32."""
+    """The `jax.lax.dot_general` of a matmul precision (see the module docstring); for the
+    low-precision-activation modes that of a float32 matmul after their rounding of the operands
+    (their layers are `LowPrecisionDense`)."""
     if precision not in PRECISIONS:
         raise ValueError(f"unknown matmul precision {precision!r}; valid: {', '.join(PRECISIONS)}")
-    if precision in ("bfloat16", "bfloat16-activations"):
-        def bf16(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
-            return jax.lax.dot_general(lhs.astype(jnp.bfloat16), rhs.astype(jnp.bfloat16), dimension_numbers,
+    if precision == "bfloat16" or precision in LOW_PRECISION_ACTIVATIONS:
+        low = LOW_PRECISION_ACTIVATIONS.get(precision, jnp.bfloat16)
+
+        def rounded(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
+            return jax.lax.dot_general(lhs.astype(low), rhs.astype(low), dimension_numbers,
                                        preferred_element_type=jnp.float32)
 
-        return bf16
+        return rounded
     if precision == "float32":
         def f32(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
             return jax.lax.dot_general(lhs, rhs, dimension_numbers, precision=jax.lax.Precision.HIGHEST,
@@ -59,6 +70,71 @@ def _uniform(scale: float):
     return init
 
 
+def _rows(x: jax.Array) -> jax.Array:
+    return x.reshape((-1, x.shape[-1]))
+
+
+@partial(jax.custom_vjp, nondiff_argnums=(3, 4, 5))
+def low_precision_dense(x, kernel, bias, dtype, out_dtype, relu: bool):
+    """``relu?(x @ kernel + bias)``: operands rounded to `dtype`, float32 accumulation, the
+    result (and the bias added to it) in `out_dtype`; `bias` may be None.
+
+    Its gradient keeps what the low precision must not round: the weight and bias gradients are
+    float32 sums of the low-precision products (a float16 result would flush the smallest
+    ones, below about 6e-8, to zero and round those below 6e-5 coarsely), and the input's
+    gradient is accumulated in float32 and then stored in the input's dtype.
+    """
+    return _low_precision_dense_fwd(x, kernel, bias, dtype, out_dtype, relu)[0]
+
+
+def _low_precision_dense_fwd(x, kernel, bias, dtype, out_dtype, relu):
+    y = jax.lax.dot_general(x.astype(dtype), kernel.astype(dtype), (((x.ndim - 1,), (0,)), ((), ())),
+                            preferred_element_type=out_dtype)
+    if bias is not None:
+        y = y + bias.astype(out_dtype)
+    if relu:
+        y = nn.relu(y)
+    return y, (x, kernel, bias, y if relu else None)
+
+
+def _low_precision_dense_bwd(dtype, out_dtype, relu, res, g):
+    x, kernel, bias, y = res
+    if relu:
+        g = jnp.where(y > 0, g, jnp.zeros_like(g))
+    g_low = g.astype(dtype)
+    dx = jax.lax.dot_general(g_low, kernel.astype(dtype), (((g.ndim - 1,), (1,)), ((), ())),
+                             preferred_element_type=jnp.float32).astype(x.dtype)
+    dk = jax.lax.dot_general(_rows(x.astype(dtype)), _rows(g_low), (((0,), (0,)), ((), ())),
+                             preferred_element_type=jnp.float32).astype(kernel.dtype)
+    db = None if bias is None else jnp.sum(_rows(g).astype(jnp.float32), axis=0).astype(bias.dtype)
+    return dx, dk, db
+
+
+low_precision_dense.defvjp(_low_precision_dense_fwd, _low_precision_dense_bwd)
+
+
+class LowPrecisionDense(nn.Module):
+    """`nn.Dense` (or `BiasInMatmulDense`: same parameters, names and init) computed by
+    `low_precision_dense`, with the relu of a hidden layer inside it."""
+
+    features: int
+    dtype: object  # the operands' (and, in a hidden layer, the result's) dtype
+    hidden: bool = True  # a hidden layer: relu, result in `dtype`; else no relu, result float32
+    bias_in_matmul: bool = False  # the bias as one more row of the kernel (`BiasInMatmulDense`)
+    kernel_init: nn.initializers.Initializer = _hidden_init
+    bias_init: nn.initializers.Initializer = nn.initializers.zeros_init()
+
+    @nn.compact
+    def __call__(self, x: jax.Array) -> jax.Array:
+        kernel = self.param("kernel", self.kernel_init, (x.shape[-1], self.features))
+        bias = self.param("bias", self.bias_init, (self.features,))
+        out_dtype = self.dtype if self.hidden else jnp.float32
+        if self.bias_in_matmul:
+            x = jnp.concatenate([x, jnp.ones(x.shape[:-1] + (1,), x.dtype)], axis=-1)
+            kernel, bias = jnp.concatenate([kernel, bias[None]], axis=0), None
+        return low_precision_dense(x, kernel, bias, self.dtype, out_dtype, self.hidden)
+
+
 class BiasInMatmulDense(nn.Module):
     """`nn.Dense` (same parameters, names and init) computed as ``[x, 1] @ [kernel; bias]``.
 
@@ -74,13 +150,12 @@ class BiasInMatmulDense(nn.Module):
     features: int
     kernel_init: nn.initializers.Initializer = _hidden_init
     dot_general: object = jax.lax.dot_general
-    dtype: object = None  # as nn.Dense's: the computation's dtype (None: the inputs' and parameters')
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
         kernel = self.param("kernel", self.kernel_init, (x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
-        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias, dtype=self.dtype)
+        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias)
         ones = jnp.ones(x.shape[:-1] + (1,), x.dtype)
         lhs, rhs = jnp.concatenate([x, ones], axis=-1), jnp.concatenate([kernel, bias[None]], axis=0)
         return self.dot_general(lhs, rhs, (((lhs.ndim - 1,), (0,)), ((), ())))
@@ -100,18 +175,19 @@ class MLP(nn.Module):
 
     @nn.compact
     def __call__(self, x: jax.Array) -> jax.Array:
+        low = LOW_PRECISION_ACTIVATIONS.get(self.precision)
+        init = _uniform(self.out_init_scale)
+        out_name = f"Dense_{len(self.hidden)}"
+        if low is not None:
+            for i, width in enumerate(self.hidden):
+                x = LowPrecisionDense(width, low, bias_in_matmul=i == 0 and self.bias_in_matmul, name=f"Dense_{i}")(x)
+            return LowPrecisionDense(self.out_dim, low, hidden=False, kernel_init=init, bias_init=init,
+                                     name=out_name)(x)
         dot = dot_general_for(self.precision)
-        # "bfloat16-activations": bfloat16 hidden layers (the plain dot of bfloat16 operands
-        # accumulates in float32 and returns bfloat16), the output layer as in "bfloat16"
-        bf16_activations = self.precision == "bfloat16-activations"
-        hidden_dtype, hidden_dot = (jnp.bfloat16, jax.lax.dot_general) if bf16_activations else (None, dot)
         for i, width in enumerate(self.hidden):
             dense = BiasInMatmulDense if (i == 0 and self.bias_in_matmul) else nn.Dense
-            x = nn.relu(dense(width, kernel_init=_hidden_init, name=f"Dense_{i}", dot_general=hidden_dot,
-                              dtype=hidden_dtype)(x))
-        init = _uniform(self.out_init_scale)
-        return nn.Dense(self.out_dim, kernel_init=init, bias_init=init, name=f"Dense_{len(self.hidden)}",
-                        dot_general=dot)(x)
+            x = nn.relu(dense(width, kernel_init=_hidden_init, name=f"Dense_{i}", dot_general=dot)(x))
+        return nn.Dense(self.out_dim, kernel_init=init, bias_init=init, name=out_name, dot_general=dot)(x)
 
 
 class Actor(nn.Module):
