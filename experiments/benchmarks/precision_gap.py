@@ -10,9 +10,11 @@ the task's dataset (generated at --size transitions where it has to be), the CQL
 1 + 3 x 10 actions per state drawn once by `cql.conservative_actions` (uniform, pi(.|s) and
 pi(.|s') scored at s, the policy's forward pass in float32), then `cql.critic_values` and
 `conservative_gap` at each precision. Recorded per agent and precision: the gap, the mean Q on
-the data, and the error of every Q against float32 (mean and standard deviation). Separates what
-rounding adds to the gap when it is measured from what a run at that precision learns
-(precision_learning.py).
+the data, the error of every Q against float32 (mean and standard deviation), and the error of
+the gradients a critic step takes: the CQL critic loss's gradient (a TD term towards float32's
+own backup plus 5 x the gap; all critic parameters, relative to float32's norm, and the share of
+its entries that are 0 where float32's are not) and the actor's dQ/da. Separates what rounding
+adds when it is measured from what a run at that precision learns (precision_learning.py).
 """
 
 from __future__ import annotations
@@ -37,20 +39,32 @@ from upq_jax.training.pretrain import load_ensemble
 NUM_RANDOM = cql.CQLConfig.num_random
 
 
-def critic_numbers(spec: AgentSpec, precision: str, actor, critic, obs, next_obs, action, key):
-    """(gap, mean Q on the data, every Q [2, 1 + 3K, B]) of one agent at `precision`; the
-    sampled actions depend on `key` alone (the policy runs in float32)."""
+MIN_Q_WEIGHT = 5.0
+
+
+def critic_numbers(spec: AgentSpec, precision: str, actor, critic, obs, next_obs, action, reward, key):
+    """(gap, mean Q on the data, every Q [2, 1 + 3K, B], the critic loss's gradient, dQ/da) of one
+    agent at `precision`; the sampled actions depend on `key` alone (the policy runs in float32),
+    the TD target is float32's (r + 0.99 min Q(s, a_data))."""
     b, a_dim = obs.shape[0], spec.action_dim
     f32 = dataclasses.replace(spec, precision="float32")
     mu2, log_std2 = f32.actor_apply(actor, jnp.concatenate([obs, next_obs]))
     mu, std, mu_n, std_n = mu2[:b], jnp.exp(log_std2[:b]), mu2[b:], jnp.exp(log_std2[b:])
     rand_a, (curr_a, curr_logp), (next_a, next_logp) = cql.conservative_actions(
         tuple(jax.random.split(key, 3)), mu, std, mu_n, std_n, NUM_RANDOM)
-    q, q_rand, q_next, q_curr = cql.critic_values(dataclasses.replace(spec, precision=precision), critic, obs, obs,
-                                                  action, rand_a, next_a, curr_a)
-    gap = cql.conservative_gap(q, q_rand, q_next, q_curr, next_logp, curr_logp, a_dim, jnp.float32(1.0))
-    every_q = jnp.concatenate([q[:, None], q_rand, q_next, q_curr], axis=1)
-    return float(jnp.mean(gap)), float(jnp.mean(q)), np.asarray(every_q)
+    at = dataclasses.replace(spec, precision=precision)
+    target = reward + 0.99 * jnp.min(cql.critic_values(f32, critic, obs, obs, action, rand_a, next_a, curr_a)[0], 0)
+
+    def loss(c):
+        q, q_rand, q_next, q_curr = cql.critic_values(at, c, obs, obs, action, rand_a, next_a, curr_a)
+        gap = cql.conservative_gap(q, q_rand, q_next, q_curr, next_logp, curr_logp, a_dim, jnp.float32(1.0))
+        td = jnp.sum(jnp.mean((q - target) ** 2, axis=-1))
+        return td + MIN_Q_WEIGHT * jnp.sum(gap), (gap, q, jnp.concatenate([q[:, None], q_rand, q_next, q_curr], 1))
+
+    (_, (gap, q, every_q)), grads = jax.value_and_grad(loss, has_aux=True)(critic)
+    dq_da = jax.grad(lambda a: jnp.sum(jnp.min(at.critic_apply(critic, obs, a), 0)))(action)
+    flat = np.concatenate([np.asarray(g).ravel() for g in jax.tree.leaves(grads)])
+    return float(jnp.mean(gap)), float(jnp.mean(q)), np.asarray(every_q), flat, np.asarray(dq_da)
 
 
 def main(argv=None) -> int:
@@ -74,21 +88,25 @@ def main(argv=None) -> int:
     if a.states > dataset.size:
         p.error(f"--states {a.states}: the dataset has {dataset.size} transitions")
     idx = np.sort(np.random.default_rng(0).choice(dataset.size, a.states, replace=False))
-    obs, next_obs, action = t.obs[idx], t.next_obs[idx], t.action[idx]
+    obs, next_obs, action, reward = t.obs[idx], t.next_obs[idx], t.action[idx], t.reward[idx]
     rows = []
     for i in range(int(meta["n_members"])):
         actor, critic = (jax.tree.map(lambda x, i=i: x[i], params[k]) for k in ("actor", "critic"))
         key = jax.random.key(i)
-        gap0, q0, every0 = critic_numbers(spec, "float32", actor, critic, obs, next_obs, action, key)
+        gap0, q0, every0, grad0, da0 = critic_numbers(spec, "float32", actor, critic, obs, next_obs, action, reward,
+                                                      key)
         for prec in a.precisions:
-            gap, q, every = critic_numbers(spec, prec, actor, critic, obs, next_obs, action, key)
+            gap, q, every, grad, da = critic_numbers(spec, prec, actor, critic, obs, next_obs, action, reward, key)
             err = every - every0
             rows.append({"agent": i, "precision": prec, "gap": gap, "gap_float32": gap0, "gap_diff": gap - gap0,
                          "q_data": q, "q_data_float32": q0, "q_error_mean": float(err.mean()),
-                         "q_error_std": float(err.std())})
+                         "q_error_std": float(err.std()),
+                         "grad_rel_error": float(np.linalg.norm(grad - grad0) / np.linalg.norm(grad0)),
+                         "grad_zero_share": float(np.mean((grad == 0) & (grad0 != 0))),
+                         "dq_da_rel_error": float(np.linalg.norm(da - da0) / np.linalg.norm(da0))})
             print({k: round(v, 4) if isinstance(v, float) else v for k, v in rows[-1].items()})
-    summary = {prec: {"gap_diff_mean": float(np.mean([r["gap_diff"] for r in rows if r["precision"] == prec])),
-                      "q_error_std_mean": float(np.mean([r["q_error_std"] for r in rows if r["precision"] == prec]))}
+    keys = ("gap_diff", "q_error_std", "grad_rel_error", "grad_zero_share", "dq_da_rel_error")
+    summary = {prec: {f"{k}_mean": float(np.mean([r[k] for r in rows if r["precision"] == prec])) for k in keys}
                for prec in a.precisions}
     write_json(a.out, {**record_header("precision_gap"), "ensemble": str(a.ensemble), "task": task,
                        "dataset": {"source": info.source, "n_transitions": info.n_transitions},
