@@ -12,7 +12,7 @@ pi(.|s') scored at s, the policy's forward pass in float32), then `cql.critic_va
 `conservative_gap` at each precision. Recorded per agent and precision: the gap, the mean Q on
 the data, the error of every Q against float32 (mean and standard deviation), and the error of
 the gradients a critic step takes: the CQL critic loss's gradient (a TD term towards float32's
-own backup plus 5 x the gap; all critic parameters, relative to float32's norm, and the share of
+backup r + 0.99 min Q(s', a') plus 5 x the gap; all critic parameters, relative to float32's norm, and the share of
 its entries that are 0 where float32's are not) and the actor's dQ/da. Separates what rounding
 adds when it is measured from what a run at that precision learns (precision_learning.py).
 """
@@ -45,7 +45,7 @@ MIN_Q_WEIGHT = 5.0
 def critic_numbers(spec: AgentSpec, precision: str, actor, critic, obs, next_obs, action, reward, key):
     """(gap, mean Q on the data, every Q [2, 1 + 3K, B], the critic loss's gradient, dQ/da) of one
     agent at `precision`; the sampled actions depend on `key` alone (the policy runs in float32),
-    the TD target is float32's (r + 0.99 min Q(s, a_data))."""
+    the TD target is float32's backup r + 0.99 min Q(s', a'), a' ~ pi(.|s') (no target network)."""
     b, a_dim = obs.shape[0], spec.action_dim
     f32 = dataclasses.replace(spec, precision="float32")
     mu2, log_std2 = f32.actor_apply(actor, jnp.concatenate([obs, next_obs]))
@@ -53,7 +53,7 @@ def critic_numbers(spec: AgentSpec, precision: str, actor, critic, obs, next_obs
     rand_a, (curr_a, curr_logp), (next_a, next_logp) = cql.conservative_actions(
         tuple(jax.random.split(key, 3)), mu, std, mu_n, std_n, NUM_RANDOM)
     at = dataclasses.replace(spec, precision=precision)
-    target = reward + 0.99 * jnp.min(cql.critic_values(f32, critic, obs, obs, action, rand_a, next_a, curr_a)[0], 0)
+    target = reward + 0.99 * jnp.min(f32.critic_apply(critic, next_obs, next_a[0]), 0)
 
     def loss(c):
         q, q_rand, q_next, q_curr = cql.critic_values(at, c, obs, obs, action, rand_a, next_a, curr_a)
