@@ -12,9 +12,10 @@ the activations move half the bytes, and only the output layer's result is float
 float16 keeps 11 significant bits (TF32's) where bfloat16 keeps 8, within a range of about
 6e-5 to 65504 for normal numbers, so these two modes compute every weight and bias gradient in
 float32 from the low-precision activations and their gradients (`LowPrecisionDense`): only the
-per-row activations and their gradients are stored in low precision. Parameters, weight
-gradients, losses and optimiser states stay float32 in every mode, and so do the activations
-in the first three.
+per-row activations and their gradients are stored in low precision (in float16 a hidden
+activation beyond 65504 would become inf; the shipped hopper-medium critics' largest layer output
+on their data is about 330). Parameters, weight gradients, losses and optimiser states stay
+float32 in every mode, and so do the activations in the first three.
 """
 
 from __future__ import annotations
