@@ -17,6 +17,7 @@ from upq_jax.data.generate import (
     default_num_envs,
     effective_num_envs,
 )
+from upq_jax.data.generate.cache import read_metadata
 from upq_jax.data.policies import (
     POLICY_DIR_ENV,
     PolicyNotFoundError,
@@ -160,6 +161,7 @@ def test_shapes_dtypes_keys_and_metadata(medium, policies):
     assert (meta["env_name"], meta["backend"], meta["seed"]) == ("hopper", "mujoco", 0)
     assert meta["size"] == n
     assert (meta["num_envs"], meta["steps_per_env"], meta["recipe"]) == (3, 1834, 2)
+    assert meta["policy_device"] == "cpu"
     # the observation is the env's function of the stored qpos/qvel
     obs = SPECS["hopper"].obs(rows["infos/qpos"], rows["infos/qvel"], np).astype(np.float32)
     np.testing.assert_array_equal(rows["observations"], obs)
@@ -328,11 +330,34 @@ def test_cache_mismatch_names_what_changed(medium, policies, tmp_path):
     spec = AgentSpec(11, 3, HIDDEN)
     save_policy(newer, "hopper", "medium", spec, _actor(spec, 99, -1.0), {"env_steps": 2000, "eval_return": 1.0})
     assert check(policy_dir=newer).startswith("policy_sha256 '")
+    # a build from before the policy ran on the CPU everywhere (no policy_device) is made again
+    older = write_d4rl(tmp_path / "older" / d4rl_filename("hopper", "medium"), rows,
+                       {k: v for k, v in read_metadata(path).items() if k != "policy_device"})
+    assert cache_mismatch("hopper-medium", older, size=2500, num_envs=3, policy_dir=policies) == (
+        "policy_device None, expected 'cpu'")
     # a file this generator did not make is not judged
     foreign = write_d4rl(tmp_path / d4rl_filename("hopper", "medium"), rows, {"generator": "someone"})
     assert cache_mismatch("hopper-medium", foreign, policy_dir=policies) is None
     # nor one whose policies are not there to compare with
     assert cache_mismatch("hopper-medium", path, size=2500, num_envs=3, policy_dir=tmp_path / "none") is None
+
+
+def test_the_behaviour_policy_runs_on_the_cpu_beside_c_mujoco(policies, monkeypatch):
+    """The rollout (policy, sampling, env state) runs with the CPU as the default device, so a
+    machine's accelerator cannot change the rows."""
+    from upq_jax.data.generate import recipes
+
+    seen = []
+
+    def spy(env, spec, params, *args):
+        seen.append(jax.config.jax_default_device)
+        return rollout(env, spec, params, *args)
+
+    rollout = recipes.rollout
+    monkeypatch.setattr(recipes, "rollout", spy)
+    _, meta = recipes.generate_arrays("hopper", "medium", 300, "mujoco", 0, 2, policies, None, False)
+    cpu = jax.devices("cpu")[0]  # (the default device otherwise: None)
+    assert seen == [cpu] and meta["policy_device"] == "cpu"
 
 
 def test_describe_and_bench(medium, policies):

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 import h5py
+import jax
 import numpy as np
 
 from upq_jax.data.generate.rollout import effective_num_envs
@@ -19,6 +20,15 @@ GENERATOR = "upq_jax"
 RECIPE = 2
 """the recipe's version: 2 keeps only complete episodes of each stream and makes medium-replay
 from a replay record (files of an older recipe are regenerated)"""
+
+
+def policy_device(backend: str) -> str:
+    """Where a build's behaviour policy runs: beside C MuJoCo (physics on the host) on the CPU,
+    so the rows are the same whatever accelerator the machine has (its matmuls, TF32 on a GPU,
+    would change their last bits, and the rollouts diverge from there); beside MJX on the
+    default device, with the physics."""
+    return "cpu" if backend == "mujoco" else jax.default_backend()
+
 
 def read_metadata(path: Path) -> dict[str, Any]:
     """metadata/* scalars of an HDF5 file (strings decoded), without reading the rows."""
@@ -53,6 +63,7 @@ def expected_meta(env_name, kind, size, backend, seed, num_envs, policy_dir) -> 
         "backend": backend,
         "num_envs": effective_num_envs(size, num_envs),
         "policy_sha256": pmeta["sha256"],
+        "policy_device": policy_device(backend),
     }
 
 
@@ -84,7 +95,8 @@ def cache_mismatch(
             m, x = (expected_meta(env_name, k, half, backend, seed, num_envs, policy_dir)
                     for k in ("medium", "expert"))
             want = {"recipe": RECIPE, "env_name": env_name, "kind": kind, "size": 2 * int(half), "seed": int(seed),
-                    "backend": backend, "policy_sha256": medium_expert_sha(m, x)}
+                    "backend": backend, "policy_sha256": medium_expert_sha(m, x),
+                    "policy_device": policy_device(backend)}
         else:
             want = expected_meta(env_name, kind, size, backend, seed, num_envs, policy_dir)
     except PolicyNotFoundError:

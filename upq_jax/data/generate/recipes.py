@@ -17,8 +17,9 @@ policy (not recorded for medium-replay).
 Randomness: a seed fixes env resets (key folded with the kind) and every action (key folded
 with the step index), so a build is deterministic for (task, size, seed, backend, num_envs),
 whatever chunk_steps (checked on CPU; on a GPU, MJX's scatter-adds may differ in the last bits
-between runs unless XLA_FLAGS=--xla_gpu_deterministic_ops=true). medium-replay is the same on
-every machine.
+between runs unless XLA_FLAGS=--xla_gpu_deterministic_ops=true). With the mujoco backend the
+behaviour policy runs on the CPU (`cache.policy_device`), so a machine's accelerator does not
+change the rows. medium-replay is the same on every machine.
 """
 
 from __future__ import annotations
@@ -35,7 +36,15 @@ import jax
 import numpy as np
 
 from upq_jax.data.d4rl import d4rl_filename, read_d4rl, write_d4rl
-from upq_jax.data.generate.cache import GENERATOR, KIND_LEVEL, RECIPE, expected_meta, medium_expert_sha, read_metadata
+from upq_jax.data.generate.cache import (
+    GENERATOR,
+    KIND_LEVEL,
+    RECIPE,
+    expected_meta,
+    medium_expert_sha,
+    policy_device,
+    read_metadata,
+)
 from upq_jax.data.generate.rollout import effective_num_envs, rollout
 from upq_jax.data.policies import load_policy, load_replay_record, replay_record_path
 from upq_jax.data.replay_record import resimulate
@@ -69,10 +78,12 @@ def generate_arrays(
         raise ValueError(f"size must be positive, got {size}")
     num_envs = effective_num_envs(size, num_envs)
     level = KIND_LEVEL[kind]
-    spec, params, pmeta = load_policy(env_name, level, policy_dir)
-    env = make_env(env_name, backend)
-    rows, timing = rollout(env, spec, params, size, num_envs, _kind_key(seed, kind), chunk_steps, progress,
-                           f"{env_name}-{kind}")
+    where = policy_device(backend)
+    with jax.default_device(jax.devices(where)[0]):  # the policy, its sampling and the env state
+        spec, params, pmeta = load_policy(env_name, level, policy_dir)
+        env = make_env(env_name, backend)
+        rows, timing = rollout(env, spec, params, size, num_envs, _kind_key(seed, kind), chunk_steps, progress,
+                               f"{env_name}-{kind}")
     meta: dict[str, Any] = {
         "generator": GENERATOR,
         "generator_version": __version__,
@@ -89,6 +100,7 @@ def generate_arrays(
         "policy_file": os.path.basename(pmeta["path"])
         or f"(random init, seed {pmeta['init_seed']})",
         "policy_sha256": pmeta["sha256"],
+        "policy_device": where,
         "policy_hidden": list(pmeta["hidden"]),
         "policy_env_steps": int(pmeta.get("env_steps", 0)),
         "policy_sampling": "stochastic",
@@ -173,6 +185,7 @@ def _medium_expert(env_name, path: Path, size, backend, seed, num_envs, policy_d
         "policy_level": "medium+expert",
         "policy_file": f"{m['policy_file']}+{x['policy_file']}",
         "policy_sha256": medium_expert_sha(m, x),
+        "policy_device": m["policy_device"],
         "policy_sampling": "stochastic",
         "algorithm": "SAC",
         "_timing": timing,
