@@ -201,7 +201,7 @@ MUTANTS = [
       "return ret[: n * e].reshape(n, e), ret[n * e :]", "return ret[e:].reshape(n, e), ret[:e]", EVAL),
     # ---- data/generate (dataset generation)
     M("dataset-policy-on-the-default-device", "state", "data/generate/recipes.py",
-      "with jax.default_device(jax.devices(where)[0]):", "with jax.default_device(None):",
+      "with jax.default_device(_device(where)):", "with jax.default_device(None):",
       ("test_generate.py::test_the_behaviour_policy_runs_on_the_cpu_beside_c_mujoco",)),
 ]
 

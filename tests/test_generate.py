@@ -360,6 +360,20 @@ def test_the_behaviour_policy_runs_on_the_cpu_beside_c_mujoco(policies, monkeypa
     assert seen == [cpu] and meta["policy_device"] == "cpu"
 
 
+def test_generation_without_a_cpu_backend_is_one_clear_line(policies, monkeypatch):
+    from upq_jax.data.generate import recipes
+
+    def devices(platform=None):
+        raise RuntimeError(f"Unknown backend {platform}")
+
+    monkeypatch.setattr(recipes.jax, "devices", devices)
+    monkeypatch.setenv("JAX_PLATFORMS", "cuda")
+    with pytest.raises(ValueError, match=r"^dataset generation runs the behaviour policy on 'cpu', which JAX does "
+                                         r"not have here \(JAX_PLATFORMS='cuda'\); allow it, e.g. "
+                                         r"JAX_PLATFORMS=cuda,cpu$"):
+        recipes.generate_arrays("hopper", "medium", 300, "mujoco", 0, 2, policies, None, False)
+
+
 def test_describe_and_bench(medium, policies):
     path, rows, _ = medium
     d = describe(path)

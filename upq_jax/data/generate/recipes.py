@@ -56,6 +56,15 @@ def _kind_key(seed: int, kind: str) -> jax.Array:
     return jax.random.fold_in(jax.random.key(seed), zlib.crc32(kind.encode()) & 0x7FFFFFFF)
 
 
+def _device(platform: str) -> jax.Device:
+    try:
+        return jax.devices(platform)[0]
+    except RuntimeError:  # e.g. JAX_PLATFORMS=cuda
+        raise ValueError(f"dataset generation runs the behaviour policy on {platform!r}, which JAX does not have "
+                         f"here (JAX_PLATFORMS={os.environ.get('JAX_PLATFORMS')!r}); allow it, e.g. "
+                         f"JAX_PLATFORMS=cuda,cpu") from None
+
+
 def generate_arrays(
     env_name: str,
     kind: str,
@@ -79,7 +88,7 @@ def generate_arrays(
     num_envs = effective_num_envs(size, num_envs)
     level = KIND_LEVEL[kind]
     where = policy_device(backend)
-    with jax.default_device(jax.devices(where)[0]):  # the policy, its sampling and the env state
+    with jax.default_device(_device(where)):  # the policy, its sampling and the env state
         spec, params, pmeta = load_policy(env_name, level, policy_dir)
         env = make_env(env_name, backend)
         rows, timing = rollout(env, spec, params, size, num_envs, _kind_key(seed, kind), chunk_steps, progress,
