@@ -86,7 +86,7 @@ def stage_dir(out: Path, name: str, fp: str, force: bool, log: Log,
                 if data is not None and before is not None and before != data:
                     raise ResultsFolderError(
                         f"{d} was made on other data ({_describe_data(before)}; now {_describe_data(data)}); "
-                        "a dataset generated with MJX, or before policy_device was recorded, depends on the device that built it (docs/datasets.md): "
+                        "a generated dataset can differ between machines (docs/datasets.md): "
                         "pass --force to redo the stage on this data or choose another --out"
                     )
                 raise ResultsFolderError(
