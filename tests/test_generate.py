@@ -30,7 +30,7 @@ from upq_jax.data.policies import (
 from upq_jax.data.replay_record import from_stream, save_record
 from upq_jax.envs import dataset_size, make_env
 from upq_jax.envs.spec import SPECS
-from upq_jax.networks import AgentSpec
+from upq_jax.networks import LOG_STD_MAX, LOG_STD_MIN, AgentSpec
 
 HIDDEN = (16, 16)
 KEYS = {
@@ -358,6 +358,57 @@ def test_the_behaviour_policy_runs_on_the_cpu_beside_c_mujoco(policies, monkeypa
     _, meta = recipes.generate_arrays("hopper", "medium", 300, "mujoco", 0, 2, policies, None, False)
     cpu = jax.devices("cpu")[0]  # (the default device otherwise: None)
     assert seen == [cpu] and meta["policy_device"] == "cpu"
+
+
+def _chain(x, layers, fused):
+    """numpy: each matmul as multiply-adds over k = 0, 1, ... in float32, each rounded once (a fused
+    multiply-add) or product and sum rounded apart."""
+    for i, (w, b) in enumerate(layers):
+        acc = np.broadcast_to(b, (x.shape[0],) + b.shape).astype(np.float32)
+        for k in range(w.shape[0]):
+            if fused:
+                acc = (acc.astype(np.float64) + x[:, k:k + 1].astype(np.float64) * w[k].astype(np.float64))
+                acc = acc.astype(np.float32)
+            else:
+                acc = acc + x[:, k:k + 1] * w[k]
+        x = np.maximum(acc, 0) if i < len(layers) - 1 else acc
+    return x
+
+
+def test_the_behaviour_policy_sums_its_matmuls_in_a_fixed_order(policies):
+    """Actor's function, each row's bits independent of the batch, and those of a chain of float32
+    multiply-adds (XLA's own matmuls pick their blocking by shape and machine)."""
+    from upq_jax.data.generate.rollout import fixed_order_actor
+
+    spec, params, _ = load_policy("hopper", "medium", policies)
+    params = jax.tree.map(jnp.asarray, params)
+    obs = 2.0 * jax.random.normal(jax.random.key(0), (64, 11))
+    fn = jax.jit(fixed_order_actor)
+    mu, log_std = fn(params, obs)
+    ref_mu, ref_log_std = spec.actor_apply(params, obs)
+    np.testing.assert_allclose(mu, ref_mu, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(log_std, ref_log_std, rtol=1e-5, atol=1e-5)
+    for m in (1, 2, 7):
+        assert np.array_equal(fn(params, obs[:m])[0], mu[:m])
+    layers = [(np.asarray(d["kernel"]), np.asarray(d["bias"])) for _, d in sorted(params["MLP_0"].items())]
+    out = np.asarray(jnp.concatenate([mu, log_std], -1))
+
+    def chain(fused):
+        x = _chain(np.asarray(obs), layers, fused)
+        return np.concatenate([x[:, :3], np.clip(x[:, 3:], LOG_STD_MIN, LOG_STD_MAX)], -1)
+
+    assert any(np.array_equal(chain(fused), out) for fused in (True, False))
+
+
+def test_the_rollout_samples_from_the_fixed_order_policy(policies, monkeypatch):
+    from upq_jax.data.generate import recipes, rollout
+
+    calls = []
+    fixed = rollout.fixed_order_actor
+    monkeypatch.setattr(rollout, "fixed_order_actor", lambda *a: calls.append(1) or fixed(*a))
+    monkeypatch.setattr(rollout, "_FNS", {})  # trace the chunk program again
+    recipes.generate_arrays("hopper", "medium", 300, "mujoco", 0, 2, policies, None, False)
+    assert calls
 
 
 def test_generation_without_a_cpu_backend_is_one_clear_line(policies, monkeypatch):

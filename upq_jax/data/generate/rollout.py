@@ -5,6 +5,9 @@ stream runs one episode length past its share of the rows, its complete episodes
 order (env-major, so episodes are contiguous) and the whole is cut to exactly `size` rows, so
 that only the very last episode is cut (a time-out unless it terminates), as in D4RL's files.
 
+The behaviour policy's matmuls are summed in a fixed order (`fixed_order_actor`), so the rows do
+not depend on how XLA blocks a matmul for the batch size and the machine.
+
 infos/qpos and infos/qvel (float64) are the state behind each observation: with the mujoco
 backend its exact C MuJoCo state, so `Env.reset_to(qpos, qvel)` + `step` re-simulates a row
 bit-for-bit; with mjx its float32 state. infos/action_log_probs is log pi(a|s) of the behaviour
@@ -24,6 +27,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from upq_jax.distributions import tanh_gaussian_sample
+from upq_jax.networks import LOG_STD_MAX, LOG_STD_MIN
 
 MAX_ENVS = 1000
 DEFAULT_CHUNK = 50
@@ -43,6 +47,32 @@ def effective_num_envs(size: int, num_envs: int | None = None) -> int:
 
 
 _FNS: dict[tuple, Callable] = {}
+
+
+def _fixed_order_dense(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> jax.Array:
+    """``bias + sum_k x[:, k] kernel[k]``, one multiply-add per k in order (a `lax.scan`)."""
+    def add(acc, xk_wk):
+        xk, wk = xk_wk
+        return acc + xk[:, None] * wk, None
+
+    out, _ = jax.lax.scan(add, jnp.broadcast_to(bias, (x.shape[0],) + bias.shape), (x.T, kernel))
+    return out
+
+
+def fixed_order_actor(params, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """`networks.Actor`'s (mu, log_std) for obs [B, O], each matmul a chain of multiply-adds over
+    its inputs in order. XLA's matmuls choose their blocking by shape and machine, so a row's
+    result can differ in its last bits with the batch size or the CPU, and a rollout diverges from
+    there; these chains give each row the same bits whatever the batch, on any machine whose XLA
+    fuses them alike (float32 multiply-adds: a fused multiply-add where the CPU has one)."""
+    layers = params["MLP_0"]
+    x = obs
+    for i in range(len(layers)):
+        x = _fixed_order_dense(x, layers[f"Dense_{i}"]["kernel"], layers[f"Dense_{i}"]["bias"])
+        if i < len(layers) - 1:
+            x = jax.nn.relu(x)
+    mu, log_std = jnp.split(x, 2, axis=-1)
+    return mu, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
 
 def _exact_state(env) -> bool:
@@ -66,7 +96,7 @@ def _chunk_fn(env, spec, num_envs: int, chunk: int) -> Callable:
         else:
             qpos, qvel = env.qpos_qvel(state)
             before = {"infos/qpos": qpos, "infos/qvel": qvel}
-        mu, log_std = spec.actor_apply(params, state.obs)
+        mu, log_std = fixed_order_actor(params, state.obs)
         key = jax.random.fold_in(act_key, t)
         action, log_prob = tanh_gaussian_sample(key, mu, jnp.exp(log_std))
         new_state, tr = env.step(state, action)
