@@ -207,7 +207,8 @@ MUTANTS = [
       "mu, log_std = fixed_order_actor(params, state.obs)", "mu, log_std = spec.actor_apply(params, state.obs)",
       ("test_generate.py::test_the_rollout_samples_from_the_fixed_order_policy",)),
     M("fixed-order-dense-as-a-matmul", "swap", "data/generate/rollout.py",
-      "    out, _ = jax.lax.scan(add, jnp.broadcast_to(bias, (x.shape[0],) + bias.shape), (x.T, kernel))\n    return out",
+      "    out, _ = jax.lax.scan(add, jnp.broadcast_to(bias, (x.shape[0],) + bias.shape), (x.T, kernel))\n"
+      "    return out",
       "    return x @ kernel + bias",
       ("test_generate.py::test_the_behaviour_policy_sums_its_matmuls_in_a_fixed_order",)),
 ]
