@@ -5,8 +5,9 @@ stream runs one episode length past its share of the rows, its complete episodes
 order (env-major, so episodes are contiguous) and the whole is cut to exactly `size` rows, so
 that only the very last episode is cut (a time-out unless it terminates), as in D4RL's files.
 
-The behaviour policy's matmuls are summed in a fixed order (`fixed_order_actor`), so the rows do
-not depend on how XLA blocks a matmul for the batch size and the machine.
+With the mujoco backend the behaviour policy's matmuls are summed in a fixed order
+(`fixed_order_actor`), so the rows do not depend on how XLA blocks a matmul for the batch size
+and the machine.
 
 infos/qpos and infos/qvel (float64) are the state behind each observation: with the mujoco
 backend its exact C MuJoCo state, so `Env.reset_to(qpos, qvel)` + `step` re-simulates a row
@@ -87,6 +88,8 @@ def _chunk_fn(env, spec, num_envs: int, chunk: int) -> Callable:
     if cache_key in _FNS:
         return _FNS[cache_key]
     exact = _exact_state(env)
+    # C MuJoCo's rows are meant to be the same on every machine; MJX's depend on the device anyway
+    actor = fixed_order_actor if env.backend == "mujoco" else spec.actor_apply
 
     def body(carry, xs):
         state, params, act_key = carry
@@ -96,7 +99,7 @@ def _chunk_fn(env, spec, num_envs: int, chunk: int) -> Callable:
         else:
             qpos, qvel = env.qpos_qvel(state)
             before = {"infos/qpos": qpos, "infos/qvel": qvel}
-        mu, log_std = fixed_order_actor(params, state.obs)
+        mu, log_std = actor(params, state.obs)
         key = jax.random.fold_in(act_key, t)
         action, log_prob = tanh_gaussian_sample(key, mu, jnp.exp(log_std))
         new_state, tr = env.step(state, action)
