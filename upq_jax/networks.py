@@ -38,20 +38,24 @@ PRECISIONS = ("default", "float32", "bfloat16", "bfloat16-activations", "float16
 LOW_PRECISION_ACTIVATIONS = {"bfloat16-activations": jnp.bfloat16, "float16-activations": jnp.float16}
 
 
-def dot_general_for(precision: Precision):
-    """The `jax.lax.dot_general` of a matmul precision (see the module docstring); for the
-    low-precision-activation modes that of a float32 matmul after their rounding of the operands
-    (their layers are `LowPrecisionDense`)."""
+def check_precision(precision: str) -> None:
+    """A one-line error unless `precision` is one of `PRECISIONS`."""
     if precision not in PRECISIONS:
         raise ValueError(f"unknown matmul precision {precision!r}; valid: {', '.join(PRECISIONS)}")
-    if precision == "bfloat16" or precision in LOW_PRECISION_ACTIVATIONS:
-        low = LOW_PRECISION_ACTIVATIONS.get(precision, jnp.bfloat16)
 
-        def rounded(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
-            return jax.lax.dot_general(lhs.astype(low), rhs.astype(low), dimension_numbers,
+
+def dot_general_for(precision: Precision):
+    """The `jax.lax.dot_general` of "default", "float32" or "bfloat16" (see the module
+    docstring); the low-precision-activation modes compute their layers with `LowPrecisionDense`."""
+    check_precision(precision)
+    if precision in LOW_PRECISION_ACTIVATIONS:
+        raise ValueError(f"{precision} computes its layers with LowPrecisionDense, not with a dot_general")
+    if precision == "bfloat16":
+        def bf16(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
+            return jax.lax.dot_general(lhs.astype(jnp.bfloat16), rhs.astype(jnp.bfloat16), dimension_numbers,
                                        preferred_element_type=jnp.float32)
 
-        return rounded
+        return bf16
     if precision == "float32":
         def f32(lhs, rhs, dimension_numbers, precision=None, preferred_element_type=None):
             return jax.lax.dot_general(lhs, rhs, dimension_numbers, precision=jax.lax.Precision.HIGHEST,
@@ -69,6 +73,12 @@ def _uniform(scale: float):
         return jax.random.uniform(key, shape, dtype, -scale, scale)
 
     return init
+
+
+def _bias_as_row(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``([x, 1], [kernel; bias])``: the bias as one more row of the kernel."""
+    return jnp.concatenate([x, jnp.ones(x.shape[:-1] + (1,), x.dtype)], axis=-1), jnp.concatenate(
+        [kernel, bias[None]], axis=0)
 
 
 def _rows(x: jax.Array) -> jax.Array:
@@ -131,8 +141,7 @@ class LowPrecisionDense(nn.Module):
         bias = self.param("bias", self.bias_init, (self.features,))
         out_dtype = self.dtype if self.hidden else jnp.float32
         if self.bias_in_matmul:
-            x = jnp.concatenate([x, jnp.ones(x.shape[:-1] + (1,), x.dtype)], axis=-1)
-            kernel, bias = jnp.concatenate([kernel, bias[None]], axis=0), None
+            (x, kernel), bias = _bias_as_row(x, kernel, bias), None
         return low_precision_dense(x, kernel, bias, self.dtype, out_dtype, self.hidden)
 
 
@@ -156,9 +165,7 @@ class BiasInMatmulDense(nn.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         kernel = self.param("kernel", self.kernel_init, (x.shape[-1], self.features))
         bias = self.param("bias", nn.initializers.zeros_init(), (self.features,))
-        x, kernel, bias = nn.dtypes.promote_dtype(x, kernel, bias)
-        ones = jnp.ones(x.shape[:-1] + (1,), x.dtype)
-        lhs, rhs = jnp.concatenate([x, ones], axis=-1), jnp.concatenate([kernel, bias[None]], axis=0)
+        lhs, rhs = _bias_as_row(*nn.dtypes.promote_dtype(x, kernel, bias))
         return self.dot_general(lhs, rhs, (((lhs.ndim - 1,), (0,)), ((), ())))
 
 
@@ -272,7 +279,7 @@ class AgentSpec:
 
     def __post_init__(self):
         object.__setattr__(self, "hidden", validate_dims("AgentSpec", self.obs_dim, self.action_dim, self.hidden))
-        dot_general_for(self.precision)  # validates the name
+        check_precision(self.precision)
 
     @property
     def actor(self) -> Actor:
