@@ -39,9 +39,6 @@ from upq_jax.training.pretrain import load_ensemble
 NUM_RANDOM = cql.CQLConfig.num_random
 
 
-MIN_Q_WEIGHT = 5.0
-
-
 def critic_numbers(spec: AgentSpec, precision: str, actor, critic, obs, next_obs, action, reward, key):
     """(gap, mean Q on the data, every Q [2, 1 + 3K, B], the critic loss's gradient, dQ/da) of one
     agent at `precision`; the sampled actions depend on `key` alone (the policy runs in float32),
@@ -53,13 +50,14 @@ def critic_numbers(spec: AgentSpec, precision: str, actor, critic, obs, next_obs
     rand_a, (curr_a, curr_logp), (next_a, next_logp) = cql.conservative_actions(
         tuple(jax.random.split(key, 3)), mu, std, mu_n, std_n, NUM_RANDOM)
     at = dataclasses.replace(spec, precision=precision)
-    target = reward + 0.99 * jnp.min(f32.critic_apply(critic, next_obs, next_a[0]), 0)
+    hp = cql.CQLHParams.create(a_dim)  # the CQL defaults: gamma 0.99, min_q_weight 5, temperature 1
+    target = reward + hp.gamma * jnp.min(f32.critic_apply(critic, next_obs, next_a[0]), 0)
 
     def loss(c):
         q, q_rand, q_next, q_curr = cql.critic_values(at, c, obs, obs, action, rand_a, next_a, curr_a)
-        gap = cql.conservative_gap(q, q_rand, q_next, q_curr, next_logp, curr_logp, a_dim, jnp.float32(1.0))
+        gap = cql.conservative_gap(q, q_rand, q_next, q_curr, next_logp, curr_logp, a_dim, hp.temperature)
         td = jnp.sum(jnp.mean((q - target) ** 2, axis=-1))
-        return td + MIN_Q_WEIGHT * jnp.sum(gap), (gap, q, jnp.concatenate([q[:, None], q_rand, q_next, q_curr], 1))
+        return td + hp.min_q_weight * jnp.sum(gap), (gap, q, jnp.concatenate([q[:, None], q_rand, q_next, q_curr], 1))
 
     (_, (gap, q, every_q)), grads = jax.value_and_grad(loss, has_aux=True)(critic)
     dq_da = jax.grad(lambda a: jnp.sum(jnp.min(at.critic_apply(critic, obs, a), 0)))(action)
