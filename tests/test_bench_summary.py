@@ -5,9 +5,12 @@ import json
 
 from scripts import ROOT, load_script
 
+from upq_jax.config import FinetuneConfig, PretrainConfig
+
 summary = load_script("experiments/benchmarks/summary.py", "bench_summary")
 
 GPU = {"platform": "gpu", "device": "GPU-A"}
+CQL_DEFAULT, FT_DEFAULT = PretrainConfig().precision, FinetuneConfig().precision  # what the figures follow
 
 
 def _write(d, name, rec):
@@ -46,8 +49,8 @@ def test_figures_from_the_older_records_use_the_pipelines_evaluation_sites(tmp_p
 def test_a_full_size_gpu_precision_ab_and_a_paper_row_take_over(tmp_path):
     _old_records(tmp_path)
     rows = [{"stage": "cql", "precision": p, "agents": 4, "minutes_4x1M": m, "seconds_per_epoch": 0.0}
-            for p, m in (("default", 8.0), ("bfloat16", 5.0))]
-    rows += [{"stage": "finetune", "precision": "default", "runs": r, "seconds_per_epoch": e,
+            for p, m in ((CQL_DEFAULT, 8.0), ("bfloat16", 5.0))]
+    rows += [{"stage": "finetune", "precision": FT_DEFAULT, "runs": r, "seconds_per_epoch": e,
               "minutes_200_epochs": m, "eval_episodes": 5} for r, e, m in ((1, 1.0, 3.5), (16, 1.8, 6.1))]
     header = {"date": "d2", "commit": "c2", **GPU, "device": "GPU-B"}
     _write(tmp_path, "precision_ab.json", {**header, "small": True, "rows": rows})
@@ -68,8 +71,8 @@ def test_a_full_size_gpu_precision_ab_and_a_paper_row_take_over(tmp_path):
 def test_precision_ab_measurements_give_the_newest_full_size_gpu_figures(tmp_path):
     def measurement(date, cql_min, sweep_min, **kw):
         rows = [{"stage": "cql", "precision": p, "agents": 4, "minutes_4x1M": m, "seconds_per_epoch": 0.0}
-                for p, m in (("default", cql_min), ("bfloat16-activations", 1.0))]
-        rows += [{"stage": "finetune", "precision": "default", "runs": r, "seconds_per_epoch": e,
+                for p, m in ((CQL_DEFAULT, cql_min), ("bfloat16", 1.0))]
+        rows += [{"stage": "finetune", "precision": FT_DEFAULT, "runs": r, "seconds_per_epoch": e,
                   "minutes_200_epochs": m, "eval_episodes": 5} for r, e, m in ((1, 1.0, 3.0), (16, 2.5, sweep_min))]
         return {"date": date, "commit": "c" + date, **GPU, "small": False, "rows": rows, **kw}
 
@@ -83,7 +86,7 @@ def test_precision_ab_measurements_give_the_newest_full_size_gpu_figures(tmp_pat
 
 def test_a_paper_precision_learning_record_gives_the_cql_figure_of_the_default_precision(tmp_path):
     _old_records(tmp_path)
-    runs = [{"precision": p, "agents": 4, "minutes_4x1M": m} for p, m in (("default", 11.5), ("bfloat16", 7.0))]
+    runs = [{"precision": p, "agents": 4, "minutes_4x1M": m} for p, m in ((CQL_DEFAULT, 11.5), ("bfloat16", 7.0))]
     head = {"date": "d3", "commit": "c3", **GPU, "task": "walker2d-medium", "runs": runs}
     for off in ({"preset": "test", "extra_args": []}, {"preset": "paper", "extra_args": ["--pretrain.epochs", "5"]},
                 {"preset": "paper", "extra_args": [], "platform": "cpu"}):

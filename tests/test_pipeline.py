@@ -397,6 +397,11 @@ def test_summary_of_a_folder_with_pretraining_only(tmp_path):
     assert P_.preset_label(s) == "paper, finetune.seeds=2"
     short = summary(dataclasses.replace(pre, epochs=10))[0]
     assert not short["comparable"] and P_.preset_label(short) == "paper (modified)"
+    # CQL at TF32 learns as at the default float16-activations (docs/performance.md); bfloat16 is another protocol
+    other = "default" if pre.precision != "default" else "float16-activations"
+    tf32 = summary(dataclasses.replace(pre, precision=other))[0]
+    assert tf32["comparable"] and P_.preset_label(tf32) == f"paper, pretrain.precision={other}, finetune.seeds=2"
+    assert not summary(dataclasses.replace(pre, precision="bfloat16-activations"))[0]["comparable"]
     summary(pre)  # config.json back to 1000 pretraining epochs
     (out / "pretrain" / "devices.json").write_text(json.dumps(
         [{"device": "H100", "first_epoch": 1}, {"device": "H200", "first_epoch": 621}]))

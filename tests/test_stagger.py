@@ -113,5 +113,6 @@ def test_the_schedule_refuses_what_it_cannot_run(sweep):
 
 def test_the_sequential_schedule_keeps_the_fingerprints_of_stages_made_before_it_existed():
     assert C.fingerprint(C.FinetuneConfig(), "x") == "54be54de7f689b03"  # as before the field was added
-    assert C.fingerprint(*C.preset("paper")) == "7d0e351b1413a3a6"
+    data, pre, fine = C.preset("paper")  # at TF32, the pretraining's precision default before float16-activations
+    assert C.fingerprint(data, dataclasses.replace(pre, precision="default"), fine) == "7d0e351b1413a3a6"
     assert C.fingerprint(C.FinetuneConfig(schedule="staggered"), "x") != "54be54de7f689b03"

@@ -97,11 +97,12 @@ class PretrainConfig:
     """actor (and temperature) learning rate"""
     critic_lr: float = 3e-4
     """critic learning rate"""
-    precision: Precision = "default"
-    """matmul precision of the networks: default (JAX's: TF32 on GPUs), float32, bfloat16
-    (bfloat16 products, float32 accumulation, parameters and optimiser states),
-    bfloat16-activations or float16-activations (bfloat16 / float16 hidden layers too;
-    upq_jax.networks)"""
+    precision: Precision = "float16-activations"
+    """matmul precision of the networks: float16-activations (float16 products and hidden
+    layers, float32 accumulation, output layer, parameters and optimiser states: TF32's rounding
+    at half its bytes, 1.47x faster on a GPU and learning the same; docs/performance.md),
+    default (JAX's: TF32 on GPUs, float32 on CPUs), float32, bfloat16 (bfloat16 products only)
+    or bfloat16-activations (bfloat16 hidden layers too; upq_jax.networks)"""
     eval_every: int = 50
     """evaluate the agents after every k epochs and the last"""
     eval_episodes: int = 10
