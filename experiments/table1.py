@@ -11,7 +11,11 @@ product's CLI, ``python -m upq_jax run --task T --preset paper --finetune.seeds 
 one process per task. A task whose published folder ``<results>/<T>`` has a
 ``finetune/done.json`` holding every requested (beta, seed) is not started again; any other is
 handed to the pipeline, which skips its finished stages and resumes an unfinished one (a folder
-made with other settings stops with the pipeline's error; pass ``-- --force`` to redo it). A
+made with other settings stops with the pipeline's error; pass ``-- --force`` to redo it). A task
+whose published folder holds only a finished pretraining at the preset's settings (and no
+``--pretrain.*`` option is passed) is fine-tuned from it: ``run --pretrained-from <results>/<T>``
+restores that pretraining and its shipped ensemble (`upq_jax.pipeline.restore`) instead of
+pretraining again, so a row's two stages may run on different machines and days. A
 finished run is published (`upq_jax.pipeline.publish`) into ``<results>/<T>``, replacing what
 was there: the folder without its checkpoints, the metrics gzipped, and the pretrained ensemble
 as ``<ensembles>/<T>.msgpack`` in float16, so that ``--ensemble T`` finds it. A failed task is
@@ -55,6 +59,7 @@ import argparse
 import csv
 import io
 import json
+import os
 import subprocess
 import sys
 import warnings
@@ -62,10 +67,11 @@ from pathlib import Path
 
 import numpy as np
 
+from upq_jax import config as C
 from upq_jax.checkpoint import read_jsonl, write_atomic, write_json
 from upq_jax.envs import TASKS, normalized_score
 from upq_jax.paper import METHODS, method_name, paper_value
-from upq_jax.pipeline.ensembles import ensemble_dir
+from upq_jax.pipeline.ensembles import ENV_VAR, ensemble_dir
 from upq_jax.pipeline.folder import stage_devices
 from upq_jax.pipeline.plots import plot_figure2
 from upq_jax.pipeline.publish import PublishError, publish
@@ -297,6 +303,19 @@ def finished(folder: Path, seeds: int, betas: tuple[float, ...]) -> bool:
     return {(float(b), s) for s in range(seeds) for b in betas} <= have
 
 
+def takes_up(folder: Path, run_dir: Path, preset: str, extra: list[str], ensembles: Path | None) -> bool:
+    """Whether the task's run starts from the published pretraining in `folder` (``run
+    --pretrained-from``): the folder has one (and names its shipped ensemble), the run has not
+    pretrained itself, and that pretraining is the preset's, unchanged by ``--pretrain.*`` options."""
+    pre = folder / "pretrain"
+    if ensembles is None or not ((pre / "done.json").is_file() and (pre / "ensemble.json").is_file()):
+        return False
+    if (run_dir / "pretrain").exists() or any(x.startswith("--pretrain.") for x in extra):
+        return False
+    theirs = json.loads((folder / "config.json").read_text()).get("pretrain")
+    return theirs == json.loads(json.dumps(C.to_dict(C.preset(preset)[1])))
+
+
 def run_missing(tasks: list[str], results: Path, work: Path, ensembles: Path | None, preset: str, seeds: int,
                 betas: tuple[float, ...], extra: list[str]) -> list[str]:
     """Run each task unfinished in `results` through the CLI in ``work/<task>``, one process each,
@@ -311,8 +330,12 @@ def run_missing(tasks: list[str], results: Path, work: Path, ensembles: Path | N
         if not finished(run_dir, seeds, betas):
             cmd = [sys.executable, "-m", "upq_jax", "run", "--task", task, "--preset", preset, "--finetune.seeds",
                    str(seeds), "--finetune.betas", *map(str, betas), "--out", str(run_dir), *extra]
+            env = None
+            if takes_up(folder, run_dir, preset, extra, ensembles):
+                cmd += ["--pretrained-from", str(folder)]
+                env = {**os.environ, ENV_VAR: str(ensembles)}
             print("[table1] " + " ".join(cmd[1:]), file=sys.stderr)
-            if subprocess.call(cmd) != 0:
+            if subprocess.call(cmd, env=env) != 0:
                 print(f"[table1] {task}: the run failed; going on", file=sys.stderr)
                 failed.append(task)
                 continue

@@ -199,6 +199,13 @@ MUTANTS = [
       "(actor, obs[: n * e].reshape(n, e, -1))", "(actor, obs[: n * e].reshape(e, n, -1).swapaxes(0, 1))", EVAL),
     M("pretrain-eval-rows-swapped", "swap", "training/pretrain.py",
       "return ret[: n * e].reshape(n, e), ret[n * e :]", "return ret[e:].reshape(n, e), ret[:e]", EVAL),
+    # ---- pipeline/restore.py (a published pretraining taken up again)
+    M("restore-on-other-data", "drop", "pipeline/restore.py",
+      "    if any(before.get(k) != here[k] for k in SAME_DATA):", "    if False:",
+      ("test_restore.py::test_refuses_what_is_not_this_runs_pretraining",)),
+    M("restore-keeps-the-published-fingerprint", "swap", "pipeline/restore.py",
+      "    fp = C.fingerprint(st.pretrain, data)", "    fp = done.get(\"fingerprint\")",
+      ("test_restore.py::test_restores_the_records_and_the_ensemble_under_this_runs_fingerprint",)),
     # ---- data/generate (dataset generation)
     M("dataset-policy-on-the-default-device", "state", "data/generate/recipes.py",
       "with jax.default_device(_device(where)):", "with jax.default_device(None):",

@@ -29,6 +29,34 @@ def _write(path, obj):
     path.write_text(json.dumps(obj))
 
 
+def test_a_published_pretraining_at_the_presets_settings_is_taken_up(monkeypatch, tmp_path):
+    from upq_jax import config as C
+
+    root, work, ens = tmp_path / "results", tmp_path / "work", tmp_path / "ens"
+    paper = json.loads(json.dumps(C.to_dict(C.preset("paper")[1])))
+    fake_folder(root / "hopper-medium", "hopper-medium", np.zeros((0, 4, N_EVALS)), np.ones(4),
+                config={"pretrain": paper})  # a pretraining only
+    _write(root / "hopper-medium" / "pretrain" / "ensemble.json", {"file": "hopper-medium.msgpack", "sha256": "s"})
+    calls = []
+    monkeypatch.setattr(table1.subprocess, "call", lambda cmd, env=None: calls.append((cmd, env)) or 1)
+
+    def run_args(extra=(), ensembles=ens):
+        calls.clear()
+        table1.run_missing(["hopper-medium"], root, work, ensembles, "paper", 4, BETAS, list(extra))
+        (cmd, env), = calls
+        return cmd, env
+
+    cmd, env = run_args()
+    assert cmd[-2:] == ["--pretrained-from", str(root / "hopper-medium")] and env[table1.ENV_VAR] == str(ens)
+    assert "--pretrained-from" not in run_args(["--pretrain.epochs", "5"])[0]  # another pretraining: run it
+    assert "--pretrained-from" not in run_args(ensembles=None)[0]  # no ensembles folder to take it from
+    _write(root / "hopper-medium" / "config.json", {"task": "hopper-medium", "pretrain": {**paper, "epochs": 5}})
+    assert run_args()[1] is None  # pretrained at other settings than the preset's
+    _write(root / "hopper-medium" / "config.json", {"task": "hopper-medium", "pretrain": paper})
+    (work / "hopper-medium" / "pretrain").mkdir(parents=True)
+    assert "--pretrained-from" not in run_args()[0]  # the run's own pretraining is resumed instead
+
+
 def fake_folder(folder, task, returns, agents, tidy=False, config=None, source="d4rl"):
     """A results folder as the pipeline writes it; returns [seeds, betas, evals] -> the runs' evaluations."""
     runs = [{"beta": b, "seed": s} for s in range(returns.shape[0]) for b in BETAS]
@@ -177,7 +205,7 @@ def test_runs_only_what_is_unfinished_and_publishes_it(results, monkeypatch, tmp
     ret, agents = np.full((3, 4, N_EVALS), 1234.0), np.ones(4)
     calls = []
 
-    def call(cmd):  # stands for the pipeline: a finished folder where --out says
+    def call(cmd, env=None):  # stands for the pipeline: a finished folder where --out says
         calls.append(cmd)
         out = cmd[cmd.index("--out") + 1]
         fake_folder(Path(out), cmd[cmd.index("--task") + 1], ret, agents)
@@ -200,7 +228,7 @@ def test_runs_only_what_is_unfinished_and_publishes_it(results, monkeypatch, tmp
     shutil.rmtree(root / "hopper-medium")  # run already, not published: published again without a run
     assert table1.run_missing(["hopper-medium"], root, work, None, "paper", 3, BETAS, []) == [] and calls == []
     assert (root / "hopper-medium" / "finetune" / "done.json").exists()
-    monkeypatch.setattr(table1.subprocess, "call", lambda cmd: 1)
+    monkeypatch.setattr(table1.subprocess, "call", lambda cmd, env=None: 1)
     assert table1.run_missing(["walker2d-random"], root, work, None, "paper", 3, BETAS, []) == ["walker2d-random"]
     assert not (root / "walker2d-random").exists()
     shutil.rmtree(root / "hopper-medium")  # finished, but nothing to ship to an ensembles folder: reported

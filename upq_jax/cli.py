@@ -52,6 +52,10 @@ class RunArgs:
     wandb: C.WandbConfig = dataclasses.field(default_factory=C.WandbConfig)
     ensemble: Path | None = None
     """(finetune, run) start from this ensemble, not pretraining: a file, or a task with a shipped one (see `tasks`)"""
+    pretrained_from: Path | None = None
+    """(finetune, run) take the pretraining stage from this published results folder and its shipped
+    ensemble (e.g. experiments/results/hopper-medium) instead of running it; its pretraining settings
+    and data must be this run's"""
     data: C.DataConfig = dataclasses.field(default_factory=C.DataConfig)
     pretrain: C.PretrainConfig = dataclasses.field(default_factory=C.PretrainConfig)
     finetune: C.FinetuneConfig = dataclasses.field(default_factory=C.FinetuneConfig)
@@ -90,9 +94,12 @@ def _pipeline(cmd: str, argv: list[str]) -> int:
         raise ValueError(f"task {args.task!r} names an environment but no dataset; e.g. {env}-medium-replay")
     task = f"{env}-{kind}"
     _check_device(args.device)
-    if cmd == "pretrain" and args.ensemble is not None:
-        raise ValueError("--ensemble applies to finetune and run (they start from it instead of pretraining); "
-                         "pretrain always trains its own ensemble")
+    for name, value in (("--ensemble", args.ensemble), ("--pretrained-from", args.pretrained_from)):
+        if cmd == "pretrain" and value is not None:
+            raise ValueError(f"{name} applies to finetune and run (they start from it instead of pretraining); "
+                             "pretrain always trains its own ensemble")
+    if args.ensemble is not None and args.pretrained_from is not None:
+        raise ValueError("--ensemble and --pretrained-from both replace pretraining; give one of them")
     st = P.Stages(task, args.preset, args.data, args.pretrain, args.finetune,
                   args.out or P.default_out(task, args.preset), args.force, args.progress, args.log, args.wandb)
     upto = {"pretrain": "pretrain", "finetune": "finetune", "run": "report"}[cmd]
@@ -104,7 +111,7 @@ def _pipeline(cmd: str, argv: list[str]) -> int:
         notice = cpu_notice(st)
         if notice is not None:
             print(notice)
-    P.run_all(st, upto=upto, ensemble=ensemble)
+    P.run_all(st, upto=upto, ensemble=ensemble, pretrained_from=args.pretrained_from)
     return 0
 
 

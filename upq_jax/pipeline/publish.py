@@ -7,10 +7,11 @@ task name (`upq_jax.pipeline.ensembles`).
 What ``dest`` gets from ``src``:
 
 - ``config.json``, ``dataset.json``, ``summary.json``, ``summary.md``, ``curves.png`` as they are;
-- per stage (``pretrain/``, ``finetune/``): ``stage.json``, ``done.json``, ``devices.json`` as they
-  are and ``metrics.jsonl.gz``: ``metrics.jsonl`` with each number written as the shortest
-  decimal that reads back to the same float32 (the metrics are float32, so they are kept exactly;
-  wall times keep 7 significant digits), gzipped (`upq_jax.checkpoint.read_jsonl` reads it where
+- per stage (``pretrain/``, ``finetune/``): ``stage.json``, ``done.json``, ``devices.json`` (and a
+  restored pretraining's ``restored.json``, `upq_jax.pipeline.restore`) as they are and
+  ``metrics.jsonl.gz``: ``metrics.jsonl`` with each number written as the shortest decimal that
+  reads back to the same float32 (the metrics are float32, so they are kept exactly; wall times
+  keep 7 significant digits), gzipped (`upq_jax.checkpoint.read_jsonl` reads it where
   ``metrics.jsonl`` is asked for);
 - not the checkpoints, ``pretrain/ensemble.msgpack`` or the tidy ``metrics.csv`` (table1 reads
   the same evaluations from ``finetune/metrics.jsonl.gz``).
@@ -19,7 +20,10 @@ What ``dest`` gets from ``src``:
 (`upq_jax.training.pretrain.drop_target_critics`): about 1.7 MB for 4 agents, half of float32, so
 that the 12 tasks' ensembles fit the repository. Fine-tuning from it starts from weights rounded to
 within 2^-11 of each value (2^-25 below 2^-14), so it is not bit-identical to the run of the
-folder; its metadata keeps the float32 file's sha256.
+folder; its metadata keeps the float32 file's sha256, and ``dest/pretrain/ensemble.json`` names
+the file and its own sha256, so that the pretraining can be taken up again from the two
+(`upq_jax.pipeline.restore`). A folder whose pretraining was itself restored from that same file
+leaves the file as it is.
 
 Only finished stages are published (a stage folder without ``done.json`` is an error), and an
 existing ``dest`` or ensemble file is replaced only with ``force``. Both are written beside
@@ -36,12 +40,15 @@ from pathlib import Path
 
 import numpy as np
 
-from upq_jax.checkpoint import read_jsonl, write_atomic
+from upq_jax.checkpoint import read_jsonl, write_atomic, write_json
+from upq_jax.data.policies import file_sha256
 from upq_jax.training.pretrain import drop_target_critics
 
 FILES = ("config.json", "dataset.json", "summary.json", "summary.md", "curves.png")
 STAGES = ("pretrain", "finetune")
-STAGE_FILES = ("stage.json", "done.json", "devices.json")
+STAGE_FILES = ("stage.json", "done.json", "devices.json", "restored.json")
+ENSEMBLE_RECORD = "ensemble.json"
+"""pretrain/ensemble.json of a published folder: {"file": "<task>.msgpack", "sha256": ...}"""
 
 
 class PublishError(ValueError):
@@ -88,6 +95,14 @@ def _write_folder(src: Path, new: Path, stages: list[str]) -> list[Path]:
     return written
 
 
+def _restored_from(src: Path, ens_dest: Path) -> bool:
+    """Whether `src`'s pretraining was restored from the file `ens_dest` as it is now."""
+    rec = src / "pretrain" / "restored.json"
+    if not (rec.is_file() and ens_dest.is_file()):
+        return False
+    return json.loads(rec.read_text()).get("sha256") == file_sha256(ens_dest)
+
+
 def publish(src: str | Path, dest: str | Path, ensembles: str | Path | None = None, force: bool = False) -> list[Path]:
     """Write the shareable form of the results folder `src` to `dest` and, with `ensembles`, its
     float16 ensemble to ``<ensembles>/<task>.msgpack``. Returns the paths written."""
@@ -114,8 +129,14 @@ def publish(src: str | Path, dest: str | Path, ensembles: str | Path | None = No
     ens_new = None
     try:
         if ens_dest is not None:  # first, so that an ensemble that cannot ship leaves dest as it was
-            ens_new = drop_target_critics(ens_src, ens_dest.with_name(ens_dest.name + ".publishing"), half=True)
+            if _restored_from(src, ens_dest):  # the shipped file itself: kept, byte for byte
+                ens_sha = file_sha256(ens_dest)
+            else:
+                ens_new = drop_target_critics(ens_src, ens_dest.with_name(ens_dest.name + ".publishing"), half=True)
+                ens_sha = file_sha256(ens_new)
         written = _write_folder(src, new, stages)
+        if ens_dest is not None:
+            written.append(write_json(new / "pretrain" / ENSEMBLE_RECORD, {"file": ens_dest.name, "sha256": ens_sha}))
     except BaseException as e:
         shutil.rmtree(new, ignore_errors=True)
         if ens_new is not None:

@@ -32,6 +32,7 @@ from upq_jax.pipeline.datasets import check_data, data_fingerprint, stage_data
 from upq_jax.pipeline.folder import Log, file_stamp, prepare_out, record_config, record_device, stage_dir
 from upq_jax.pipeline.placement import eval_site, host_worker
 from upq_jax.pipeline.report import report
+from upq_jax.pipeline.restore import restore_pretraining
 from upq_jax.pipeline.settings import Stages
 from upq_jax.replay import density
 from upq_jax.training import finetune as F
@@ -252,8 +253,12 @@ def stage_report(st: Stages, log: Log = print) -> dict:
     return report(st.out, st.task, st.preset, log=log)
 
 
-def run_all(st: Stages, upto: str = "report", ensemble: Path | None = None, log: Log = print) -> dict | None:
-    """Run the stages in order up to `upto` ("data", "pretrain", "finetune" or "report")."""
+def run_all(st: Stages, upto: str = "report", ensemble: Path | None = None, log: Log = print,
+            pretrained_from: Path | None = None) -> dict | None:
+    """Run the stages in order up to `upto` ("data", "pretrain", "finetune" or "report"); with
+    `ensemble`, fine-tuning starts from that file instead of a pretraining stage; with
+    `pretrained_from` (a published results folder), the pretraining stage is restored from it
+    (`upq_jax.pipeline.restore`) instead of run."""
     check_data(st)
     tracking.check_loggers(st.log)
     if st.finetune.schedule == "staggered" and upto in ("finetune", "report"):  # before any stage runs
@@ -263,6 +268,8 @@ def run_all(st: Stages, upto: str = "report", ensemble: Path | None = None, log:
     dataset, info = stage_data(st, log)
     if upto == "data":
         return None
+    if pretrained_from is not None:
+        restore_pretraining(st, info, pretrained_from, log=log)
     ens = ensemble if ensemble is not None else stage_pretrain(st, dataset, info, log)
     if upto != "pretrain":
         stage_finetune(st, dataset, info, Path(ens), log)
