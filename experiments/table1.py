@@ -12,8 +12,9 @@ one process per task. A task whose published folder ``<results>/<T>`` has a
 ``finetune/done.json`` holding every requested (beta, seed) is not started again; any other is
 handed to the pipeline, which skips its finished stages and resumes an unfinished one (a folder
 made with other settings stops with the pipeline's error; pass ``-- --force`` to redo it). A task
-whose published folder holds only a finished pretraining at the preset's settings (and no
-``--pretrain.*`` option is passed) is fine-tuned from it: ``run --pretrained-from <results>/<T>``
+whose published folder holds only a finished pretraining at the preset's settings (CQL's
+precision may be TF32 or float16-activations, which learn the same; no ``--pretrain.*`` option
+passed) is fine-tuned from it: ``run --pretrained-from <results>/<T>``
 restores that pretraining and its shipped ensemble (`upq_jax.pipeline.restore`) instead of
 pretraining again, so a row's two stages may run on different machines and days. A
 finished run is published (`upq_jax.pipeline.publish`) into ``<results>/<T>``, replacing what
@@ -75,7 +76,7 @@ from upq_jax.pipeline.ensembles import ENV_VAR, ensemble_dir
 from upq_jax.pipeline.folder import stage_devices
 from upq_jax.pipeline.plots import plot_figure2
 from upq_jax.pipeline.publish import PublishError, publish
-from upq_jax.pipeline.report import comparable, overrides, superseded
+from upq_jax.pipeline.report import comparable, overrides, same_protocol, superseded
 
 BETAS = (0.1, 0.01, 0.001, 0.0)
 LAST = 10  # evaluations averaged in last10_mean
@@ -303,17 +304,29 @@ def finished(folder: Path, seeds: int, betas: tuple[float, ...]) -> bool:
     return {(float(b), s) for s in range(seeds) for b in betas} <= have
 
 
-def takes_up(folder: Path, run_dir: Path, preset: str, extra: list[str], ensembles: Path | None) -> bool:
-    """Whether the task's run starts from the published pretraining in `folder` (``run
-    --pretrained-from``): the folder has one (and names its shipped ensemble), the run has not
-    pretrained itself, and that pretraining is the preset's, unchanged by ``--pretrain.*`` options."""
+def take_up(folder: Path, run_dir: Path, preset: str, extra: list[str], ensembles: Path | None) -> list[str] | None:
+    """The `run` options that start the task from the published pretraining in `folder`
+    (``--pretrained-from``, and the settings it differs from the preset in), or None: the folder
+    must have one (and name its shipped ensemble), the run must not have pretrained itself
+    (a pretraining it restored from `folder` is resumed with the same options) nor pass
+    ``--pretrain.*`` options, and the pretraining must be the preset's but for what keeps
+    the protocol (`upq_jax.pipeline.report.same_protocol`: CQL's precision between TF32 and
+    float16-activations)."""
     pre = folder / "pretrain"
     if ensembles is None or not ((pre / "done.json").is_file() and (pre / "ensemble.json").is_file()):
-        return False
-    if (run_dir / "pretrain").exists() or any(x.startswith("--pretrain.") for x in extra):
-        return False
-    theirs = json.loads((folder / "config.json").read_text()).get("pretrain")
-    return theirs == json.loads(json.dumps(C.to_dict(C.preset(preset)[1])))
+        return None
+    own = (run_dir / "pretrain").exists() and not (run_dir / "pretrain" / "restored.json").exists()
+    if own or any(x.startswith("--pretrain.") for x in extra):  # (a restored one resumes with the same options)
+        return None
+    theirs = json.loads((folder / "config.json").read_text()).get("pretrain") or {}
+    mine = json.loads(json.dumps(C.to_dict(C.preset(preset)[1])))
+    changed = {f"pretrain.{k}": theirs.get(k) for k in set(mine) | set(theirs) if theirs.get(k) != mine.get(k)}
+    if not same_protocol(changed):
+        return None
+    options = ["--pretrained-from", str(folder)]
+    for k, v in sorted(changed.items()):  # e.g. --pretrain.precision default
+        options += [f"--{k.replace('_', '-')}", str(v)]
+    return options
 
 
 def run_missing(tasks: list[str], results: Path, work: Path, ensembles: Path | None, preset: str, seeds: int,
@@ -330,9 +343,9 @@ def run_missing(tasks: list[str], results: Path, work: Path, ensembles: Path | N
         if not finished(run_dir, seeds, betas):
             cmd = [sys.executable, "-m", "upq_jax", "run", "--task", task, "--preset", preset, "--finetune.seeds",
                    str(seeds), "--finetune.betas", *map(str, betas), "--out", str(run_dir), *extra]
-            env = None
-            if takes_up(folder, run_dir, preset, extra, ensembles):
-                cmd += ["--pretrained-from", str(folder)]
+            env, options = None, take_up(folder, run_dir, preset, extra, ensembles)
+            if options is not None:
+                cmd += options
                 env = {**os.environ, ENV_VAR: str(ensembles)}
             print("[table1] " + " ".join(cmd[1:]), file=sys.stderr)
             if subprocess.call(cmd, env=env) != 0:

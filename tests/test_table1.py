@@ -52,8 +52,17 @@ def test_a_published_pretraining_at_the_presets_settings_is_taken_up(monkeypatch
     assert "--pretrained-from" not in run_args(ensembles=None)[0]  # no ensembles folder to take it from
     _write(root / "hopper-medium" / "config.json", {"task": "hopper-medium", "pretrain": {**paper, "epochs": 5}})
     assert run_args()[1] is None  # pretrained at other settings than the preset's
+    other = "default" if paper["precision"] != "default" else "float16-activations"  # TF32 learns the same
+    _write(root / "hopper-medium" / "config.json", {"task": "hopper-medium", "pretrain": {**paper, "precision": other}})
+    assert run_args()[0][-4:] == ["--pretrained-from", str(root / "hopper-medium"), "--pretrain.precision", other]
+    _write(root / "hopper-medium" / "config.json",
+           {"task": "hopper-medium", "pretrain": {**paper, "precision": "bfloat16-activations"}})
+    assert run_args()[1] is None  # a precision that learns otherwise
     _write(root / "hopper-medium" / "config.json", {"task": "hopper-medium", "pretrain": paper})
     (work / "hopper-medium" / "pretrain").mkdir(parents=True)
+    _write(work / "hopper-medium" / "pretrain" / "restored.json", {"from": "there"})
+    assert "--pretrained-from" in run_args()[0]  # an interrupted run from it resumes with the same options
+    (work / "hopper-medium" / "pretrain" / "restored.json").unlink()
     assert "--pretrained-from" not in run_args()[0]  # the run's own pretraining is resumed instead
 
 

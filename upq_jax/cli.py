@@ -108,7 +108,7 @@ def _pipeline(cmd: str, argv: list[str]) -> int:
     ensemble = resolve_ensemble(args.ensemble) if args.ensemble is not None else None
     if ensemble is None:
         P.check_data(st)  # a missing dataset fails before the timing below
-        notice = cpu_notice(st)
+        notice = cpu_notice(st) if args.pretrained_from is None else None  # a notice of pretraining's cost
         if notice is not None:
             print(notice)
     P.run_all(st, upto=upto, ensemble=ensemble, pretrained_from=args.pretrained_from)
