@@ -102,6 +102,10 @@ def test_a_paper_precision_learning_record_gives_the_cql_figure_of_the_default_p
     assert summary.summarise(tmp_path)["cql_4x1M_min"] == 11.5
     _write(tmp_path, "precision_learning.json", {**head, "preset": "paper", "extra_args": finetune_only + ["1"]})
     assert summary.summarise(tmp_path)["cql_4x1M_min"] == 10.0
+    ft_runs = [{"precision": CQL_DEFAULT, "minutes_200_epochs": 6.0, "runs": []}]  # a fine-tuning comparison
+    _write(tmp_path, "precision_learning.json", {**head, "preset": "paper", "extra_args": [], "stage": "finetune",
+                                                 "runs": ft_runs})
+    assert summary.summarise(tmp_path)["cql_4x1M_min"] == 10.0
 
 
 def test_the_committed_summary_is_what_the_committed_records_give():

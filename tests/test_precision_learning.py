@@ -1,7 +1,9 @@
-"""experiments/benchmarks/precision_learning.py: the seed-spread test of two precisions' runs, against
-numpy written out, and the whole script on two tiny pretraining runs."""
+"""experiments/benchmarks/precision_learning.py: the seed-spread test of two precisions' runs (plain and
+stratified by beta), against numpy written out, and the whole script on two tiny pretraining runs and
+two tiny fine-tuning sweeps from one published pretraining."""
 
 import json
+import os
 import subprocess
 import sys
 
@@ -20,6 +22,21 @@ def test_within_spread_is_the_welch_two_standard_error_test():
     assert t["within"] == (abs(np.mean(b) - np.mean(a)) <= 2 * se)
     assert t["within"]
     assert not pl.within_spread(a, [x + 10 for x in b])["within"]  # far outside the seeds' spread
+
+
+def test_the_stratified_test_averages_each_betas_difference_against_their_pooled_error():
+    a = [10.0, 100.0, 12.0, 104.0, 11.0, 102.0, 13.0, 98.0]  # betas 0.1, 0 alternating, seed-major
+    b = [11.0, 101.0, 14.0, 108.0, 12.5, 103.0, 13.5, 99.0]
+    strata = [0.1, 0.0] * 4
+    t = pl.within_spread(a, b, strata)
+    x, y, g = np.array(a), np.array(b), np.array(strata)
+    diffs = [y[g == v].mean() - x[g == v].mean() for v in (0.0, 0.1)]
+    var = sum(x[g == v].var(ddof=1) / 4 + y[g == v].var(ddof=1) / 4 for v in (0.0, 0.1))
+    assert t["diff"] == pytest.approx(np.mean(diffs)) and t["se"] == pytest.approx(np.sqrt(var) / 2)
+    assert t["within"] == (abs(np.mean(diffs)) <= 2 * np.sqrt(var) / 2)
+    # pooled over betas, the spread between them hides the difference; stratified, it does not
+    shifted = [v + 3.0 for v in a]
+    assert pl.within_spread(a, shifted)["within"] and not pl.within_spread(a, shifted, strata)["within"]
 
 
 def _run(precision, wall, returns, q_shift):
@@ -57,8 +74,38 @@ def test_the_script_runs_both_precisions_and_records_them(tmp_path):
     assert [r["wall_s"] for r in again["runs"]] == [r["wall_s"] for r in rec["runs"]]
 
 
+@pytest.mark.slow  # a tiny run, published, then fine-tuned from it at two precisions
+def test_the_script_compares_fine_tuning_sweeps_from_one_published_pretraining(tmp_path):
+    from cli_runs import run, write_random_hopper
+
+    from upq_jax.pipeline.publish import publish
+
+    data = write_random_hopper(tmp_path / "hopper_medium-v2.hdf5")
+    base = ["--data.dataset", str(data), "--finetune.seeds", "2"]
+    assert run(["run", "--task", "hopper-medium", "--preset", "test", "--no-progress", *base,
+                "--out", str(tmp_path / "run")])[0] == 0
+    publish(tmp_path / "run", tmp_path / "pub", ensembles=tmp_path / "ens")
+    out = tmp_path / "ft.json"
+    cmd = [sys.executable, str(ROOT / "experiments/benchmarks/precision_learning.py"), str(out), "--stage",
+           "finetune", "--pretrained-from", str(tmp_path / "pub"), "--task", "hopper-medium", "--work",
+           str(tmp_path / "work"), "--preset", "test", "--precisions", "default", "float16-activations",
+           "--every", "1", "--", *base]
+    subprocess.run(cmd, check=True, cwd=tmp_path, env={**os.environ, "UPQ_JAX_ENSEMBLE_DIR": str(tmp_path / "ens")})
+    rec = json.loads(out.read_text())
+    assert rec["stage"] == "finetune" and rec["pretrained_from"] == str(tmp_path / "pub")
+    assert [r["precision"] for r in rec["runs"]] == ["default", "float16-activations"]
+    for r in rec["runs"]:  # 2 betas x 2 seeds, each run's final return beside its beta
+        assert len(r["return_runs"]) == len(r["strata"]) == 4 and sorted(set(r["strata"])) == [0.0, 0.01]
+        assert r["curves"]["epoch"] == [1, 2] and all(len(v) == 4 for v in r["curves"]["return"])
+    (c,) = rec["comparisons"]
+    assert c["precision"] == "float16-activations" and np.isfinite(c["final_return"]["se"])
+    assert all(c[k]["epochs_compared"] == 2 for k in pl.FINETUNE_CURVES)
+
+
 def test_bad_arguments_are_one_line_errors(tmp_path, capsys):
     for bad, named in ((["--precisions", "default"], "--precisions default: give two or more distinct"),
+                       (["--stage", "finetune"], "--pretrained-from DIR goes with --stage finetune"),
+                       (["--pretrained-from", str(tmp_path)], "--pretrained-from DIR goes with --stage finetune"),
                        (["--precisions", "default", "fp8"], "--precisions default fp8"),
                        (["--precisions", "bfloat16", "bfloat16"], "--precisions bfloat16 bfloat16"),
                        (["--every", "0"], "--every 0: must be at least 1")):

@@ -1,7 +1,9 @@
-"""CQL pretraining at two matmul precisions, whole runs: what the agents learn and how long it takes.
+"""A stage at two matmul precisions, whole runs: what is learned and how long it takes.
 
     python experiments/benchmarks/precision_learning.py OUT.json [--task walker2d-medium]
         [--work DIR] [--precisions default bfloat16] [--preset paper] [--every K] [-- ARGS...]
+    python experiments/benchmarks/precision_learning.py OUT.json --stage finetune
+        --pretrained-from experiments/results/TASK --task TASK [...] [-- ARGS...]
 
 For each precision, one after the other on one machine, `python -m upq_jax pretrain --task TASK
 --preset PRESET --pretrain.precision P --out WORK/P` in a fresh process (the same seeds, so the
@@ -19,6 +21,16 @@ the agents, sqrt(s_a^2 / n + s_b^2 / n). A difference within 2 of those is "with
 spread"; a curve's `within_fraction` is the share of its compared epochs that are.
 `experiments/benchmarks/summary.py` reads the default precision's minutes as the headline CQL
 figure once such a record exists at the paper's settings on a GPU.
+
+`--stage finetune` compares fine-tuning sweeps instead: `python -m upq_jax finetune --task TASK
+--preset PRESET --finetune.precision P --pretrained-from DIR --out WORK/P`, every precision
+starting from the same published pretraining (`upq_jax.pipeline.restore`; after `--`: more
+`finetune` arguments, such as the seeds and betas, and the pretraining's own settings where they
+are not the preset's). Per precision: the stage's wall seconds and the minutes of 200 epochs, each
+run's final return (its beta and seed beside it) and the return, critic-loss and Q curves. Runs
+of different betas learn differently, so each comparison is stratified by beta: the mean over
+betas of each beta's difference of means over seeds, against the standard error
+sqrt(sum of each beta's Welch variance) / betas.
 """
 
 from __future__ import annotations
@@ -37,6 +49,7 @@ from upq_jax.checkpoint import read_jsonl, write_json
 from upq_jax.networks import PRECISIONS
 
 CURVES = ("critic_loss", "cql_gap", "q_data")
+FINETUNE_CURVES = ("return", "critic_loss", "q_mean")
 
 
 def run_summary(folder: Path, every: int) -> dict:
@@ -58,24 +71,49 @@ def run_summary(folder: Path, every: int) -> dict:
     }
 
 
-def within_spread(a, b) -> dict:
-    """The difference of the means of b and a (samples over agents) against its Welch standard error."""
+def finetune_summary(folder: Path, every: int) -> dict:
+    """What one precision's fine-tuning folder records: time, each run's final return, curves."""
+    rows = read_jsonl(folder / "finetune" / "metrics.jsonl")
+    done = json.loads((folder / "finetune" / "done.json").read_text())
+    config = json.loads((folder / "config.json").read_text())["finetune"]
+    evals = [r for r in rows if "return" in r]
+    picked = [r for r in rows if all(k in r for k in FINETUNE_CURVES) and (r["epoch"] % every == 0 or r is rows[-1])]
+    return {
+        "folder": str(folder), "precision": config["precision"], "runs": done["runs"],
+        "strata": [float(r["beta"]) for r in done["runs"]], "epochs": config["epochs"],
+        "wall_s": done["wall_s"], "minutes_200_epochs": done["wall_s"] / 60 * 200 / config["epochs"],
+        "final_epoch": evals[-1]["epoch"], "return_runs": list(map(float, evals[-1]["return"])),
+        "curves": {"epoch": [r["epoch"] for r in picked],
+                   **{k: [list(map(float, r[k])) for r in picked] for k in FINETUNE_CURVES}},
+    }
+
+
+def within_spread(a, b, strata=None) -> dict:
+    """The difference of the means of b and a (samples over agents or seeds) against its Welch
+    standard error; with `strata` (a label per sample, the same for a and b), the mean over the
+    strata of each one's difference, against sqrt(sum of their Welch variances) / strata."""
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    se = float(np.sqrt(a.var(ddof=1) / a.size + b.var(ddof=1) / b.size))
-    diff = float(b.mean() - a.mean())
+    labels = np.zeros(a.size) if strata is None else np.asarray(strata)
+    groups = [labels == g for g in np.unique(labels)]
+    diffs = [b[m].mean() - a[m].mean() for m in groups]
+    var = sum(a[m].var(ddof=1) / m.sum() + b[m].var(ddof=1) / m.sum() for m in groups)
+    se, diff = float(np.sqrt(var) / len(groups)), float(np.mean(diffs))
     return {"mean_a": float(a.mean()), "mean_b": float(b.mean()), "diff": diff, "se": se,
             "within": bool(abs(diff) <= 2 * se)}
 
 
 def compare(base: dict, other: dict) -> dict:
-    """`other` against `base`: the final returns and each curve over the epochs both recorded."""
+    """`other` against `base`: the final returns and each curve over the epochs both recorded
+    (fine-tuning runs stratified by their beta)."""
+    final, curves = ("return_runs", FINETUNE_CURVES) if "return_runs" in base else ("return_agents", CURVES)
+    strata = base.get("strata")
     out = {"baseline": base["precision"], "precision": other["precision"],
            "speedup": base["wall_s"] / other["wall_s"],
-           "final_return": within_spread(base["return_agents"], other["return_agents"])}
+           "final_return": within_spread(base[final], other[final], strata)}
     epochs_b = {e: i for i, e in enumerate(base["curves"]["epoch"])}
     common = [(epochs_b[e], j) for j, e in enumerate(other["curves"]["epoch"]) if e in epochs_b]
-    for k in CURVES:
-        tests = [within_spread(base["curves"][k][i], other["curves"][k][j]) for i, j in common]
+    for k in curves:
+        tests = [within_spread(base["curves"][k][i], other["curves"][k][j], strata) for i, j in common]
         last = tests[-1] if tests else None
         out[k] = {"epochs_compared": len(tests),
                   "within_fraction": float(np.mean([t["within"] for t in tests])) if tests else None,
@@ -89,11 +127,14 @@ def main(argv=None) -> int:
     p.add_argument("--task", default="walker2d-medium")
     p.add_argument("--work", type=Path, default=None,
                    help="where the runs' results folders go (WORK/<precision>; reused when complete; "
-                        "default results/precision_learning/<task>, as the pipeline's results/<task>)")
+                        "default results/precision_learning/<task>/<stage>, as the pipeline's results/<task>)")
     p.add_argument("--precisions", nargs="+", default=["default", "bfloat16"],
                    help=f"the first is the baseline; valid: {', '.join(PRECISIONS)}")
     p.add_argument("--preset", default="paper", help="the pipeline's preset (summary.py reads paper records only)")
     p.add_argument("--every", type=int, default=10, help="keep every k-th epoch of the curves in the record")
+    p.add_argument("--stage", choices=["pretrain", "finetune"], default="pretrain")
+    p.add_argument("--pretrained-from", type=Path, default=None,
+                   help="(--stage finetune) the published results folder every precision fine-tunes from")
     argv = sys.argv[1:] if argv is None else list(argv)
     cut = argv.index("--") if "--" in argv else len(argv)
     a, extra = p.parse_args(argv[:cut]), argv[cut + 1:]
@@ -102,21 +143,27 @@ def main(argv=None) -> int:
         p.error(f"--precisions {' '.join(a.precisions)}: give two or more distinct of {', '.join(PRECISIONS)}")
     if a.every < 1:
         p.error(f"--every {a.every}: must be at least 1")
-    work = a.work or Path("results") / "precision_learning" / a.task
+    if (a.stage == "finetune") != (a.pretrained_from is not None):
+        p.error("--pretrained-from DIR goes with --stage finetune (the pretraining every precision starts from)")
+    work = a.work or Path("results") / "precision_learning" / a.task / a.stage
     runs = []
     for prec in a.precisions:
         folder = work / prec
-        cmd = [sys.executable, "-m", "upq_jax", "pretrain", "--task", a.task, "--preset", a.preset,
-               "--pretrain.precision", prec, "--out", str(folder), "--no-progress", *extra]
+        cmd = [sys.executable, "-m", "upq_jax", a.stage, "--task", a.task, "--preset", a.preset,
+               f"--{a.stage}.precision", prec, "--out", str(folder), "--no-progress", *extra]
+        if a.stage == "finetune":
+            cmd += ["--pretrained-from", str(a.pretrained_from)]
         print(f"precision_learning: {prec}: {' '.join(cmd[1:])}", flush=True)
         t0 = time.perf_counter()
         rc = subprocess.run(cmd).returncode
         if rc != 0:
             print(f"precision_learning.py: `{' '.join(cmd[1:])}` exited with {rc}; no record written", file=sys.stderr)
             return rc
-        runs.append({**run_summary(folder, a.every), "process_s": time.perf_counter() - t0})
+        summary = run_summary if a.stage == "pretrain" else finetune_summary
+        runs.append({**summary(folder, a.every), "process_s": time.perf_counter() - t0})
     # the header after the runs: asking JAX for the device makes this process take it
-    record = {**record_header("precision_learning"), "task": a.task, "preset": a.preset, "extra_args": extra,
+    record = {**record_header("precision_learning"), "stage": a.stage, "task": a.task, "preset": a.preset,
+              "extra_args": extra, **({"pretrained_from": str(a.pretrained_from)} if a.pretrained_from else {}),
               "runs": runs, "comparisons": [compare(runs[0], r) for r in runs[1:]]}
     write_json(a.out, record)
     brief = {k: v for k, v in record.items() if k != "runs"}

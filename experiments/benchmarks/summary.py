@@ -79,11 +79,11 @@ def _pretraining_unchanged(extra_args: list[str]) -> bool:
 def _from_precision_learning(rec: dict | None) -> dict:
     """The CQL figure of a precision_learning.json: its paper-setting run at the default precision."""
     if (rec is None or rec.get("platform") != "gpu" or rec.get("preset") != "paper"
-            or not _pretraining_unchanged(rec.get("extra_args", []))):
+            or rec.get("stage", "pretrain") != "pretrain" or not _pretraining_unchanged(rec.get("extra_args", []))):
         return {}
     default = PretrainConfig().precision
     for r in rec["runs"]:
-        if r["precision"] == default and r["agents"] == 4:
+        if r["precision"] == default and r.get("agents") == 4:
             src = (f"precision_learning.json ({rec['date']}, {rec['commit']}): {rec['task']}, the whole pretraining "
                    f"run, {default} precision")
             return {"cql_4x1M_min": (r["minutes_4x1M"], src, rec["device"])}
