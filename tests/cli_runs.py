@@ -1,5 +1,5 @@
 """Helpers of the tests that drive the CLI end to end: a small random D4RL-layout hopper file, a CLI
-call with its captured output, and an interrupted run resumed."""
+call with its captured output, a small run published, and an interrupted run resumed."""
 
 import re
 
@@ -32,6 +32,19 @@ def run(args, capsys=None):
     rc = cli.main(args)
     out = capsys.readouterr() if capsys else None
     return rc, out
+
+
+def published_run(tmp_path, *extra: str) -> list[str]:
+    """A small hopper-medium run (test preset, a random dataset, `extra` options) in tmp_path/run,
+    published into tmp_path/pub with its ensemble in tmp_path/ens. Returns the run's options
+    (all but --out), for running again from it."""
+    from upq_jax.pipeline.publish import publish
+
+    data = write_random_hopper(tmp_path / "hopper_medium-v2.hdf5")
+    base = ["--task", "hopper-medium", "--preset", "test", "--data.dataset", str(data), "--no-progress", *extra]
+    assert run(["run", *base, "--out", str(tmp_path / "run")])[0] == 0
+    publish(tmp_path / "run", tmp_path / "pub", ensembles=tmp_path / "ens")
+    return base
 
 
 class MachineLost(Exception):

@@ -68,7 +68,7 @@ def test_cli_tasks_lists_them_and_finetune_resolves_a_name(assets, tmp_path, mon
     assert "pretrained ensembles: hopper-medium" in capsys.readouterr().out
 
     seen = {}
-    monkeypatch.setattr(P, "run_all", lambda st, upto, ensemble: seen.update(upto=upto, ensemble=ensemble))
+    monkeypatch.setattr(P, "run_all", lambda st, upto, ensemble, **kw: seen.update(upto=upto, ensemble=ensemble))
     base = ["finetune", "--task", "hopper-medium", "--preset", "test", "--out", str(tmp_path / "out")]
     assert cli.main(base + ["--ensemble", "hopper-medium"]) == 0
     assert seen == {"upto": "finetune", "ensemble": path}

@@ -76,15 +76,10 @@ def test_the_script_runs_both_precisions_and_records_them(tmp_path):
 
 @pytest.mark.slow  # a tiny run, published, then fine-tuned from it at two precisions
 def test_the_script_compares_fine_tuning_sweeps_from_one_published_pretraining(tmp_path):
-    from cli_runs import run, write_random_hopper
+    from cli_runs import published_run
 
-    from upq_jax.pipeline.publish import publish
-
-    data = write_random_hopper(tmp_path / "hopper_medium-v2.hdf5")
-    base = ["--data.dataset", str(data), "--finetune.seeds", "2"]
-    assert run(["run", "--task", "hopper-medium", "--preset", "test", "--no-progress", *base,
-                "--out", str(tmp_path / "run")])[0] == 0
-    publish(tmp_path / "run", tmp_path / "pub", ensembles=tmp_path / "ens")
+    run_options = published_run(tmp_path, "--finetune.seeds", "2")
+    base = ["--data.dataset", run_options[run_options.index("--data.dataset") + 1], "--finetune.seeds", "2"]
     out = tmp_path / "ft.json"
     cmd = [sys.executable, str(ROOT / "experiments/benchmarks/precision_learning.py"), str(out), "--stage",
            "finetune", "--pretrained-from", str(tmp_path / "pub"), "--task", "hopper-medium", "--work",

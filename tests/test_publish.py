@@ -8,7 +8,7 @@ import json
 import jax
 import numpy as np
 import pytest
-from cli_runs import run, write_random_hopper
+from cli_runs import published_run, run
 from scripts import load_script
 
 from upq_jax.checkpoint import load_params, read_jsonl, save_params
@@ -129,12 +129,8 @@ def test_a_publish_that_fails_leaves_the_published_folder_and_ensemble_as_they_w
 
 @pytest.mark.slow  # a whole (small) run through the CLI, then fine-tuning from its shipped ensemble
 def test_ships_the_ensemble_by_task_name_and_fine_tunes_from_it(tmp_path, monkeypatch, capsys):
-    data = write_random_hopper(tmp_path / "hopper_medium-v2.hdf5")
-    base = ["--task", "hopper-medium", "--preset", "test", "--data.dataset", str(data), "--no-progress",
-            "--finetune.betas", "0"]
-    assert run(["run", *base, "--out", str(tmp_path / "run")])[0] == 0
+    base = published_run(tmp_path, "--finetune.betas", "0")
     ens = tmp_path / "ens"
-    publish(tmp_path / "run", tmp_path / "pub", ensembles=ens)
     shipped, full = ens / "hopper-medium.msgpack", tmp_path / "run" / "pretrain" / "ensemble.msgpack"
     assert shipped.stat().st_size < 0.35 * full.stat().st_size  # no target critics, half the bytes per value
     _, p16, meta = pretrain.load_ensemble(shipped)

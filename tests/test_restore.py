@@ -7,7 +7,7 @@ import json
 import types
 
 import pytest
-from cli_runs import run, write_random_hopper
+from cli_runs import published_run, run
 
 from upq_jax import config as C
 from upq_jax.checkpoint import read_jsonl
@@ -111,12 +111,8 @@ def test_the_cli_takes_one_way_of_skipping_pretraining(tmp_path, capsys):
 def test_run_pretrained_from_a_published_folder_fine_tunes_from_its_shipped_ensemble(tmp_path, monkeypatch, capsys):
     from upq_jax.pipeline import stages
 
-    data = write_random_hopper(tmp_path / "hopper_medium-v2.hdf5")
-    base = ["--task", "hopper-medium", "--preset", "test", "--data.dataset", str(data), "--no-progress",
-            "--finetune.betas", "0"]
-    assert run(["run", *base, "--out", str(tmp_path / "run")])[0] == 0
+    base = published_run(tmp_path, "--finetune.betas", "0")
     ens = tmp_path / "ens"
-    publish(tmp_path / "run", tmp_path / "pub", ensembles=ens)
     shipped = ens / "hopper-medium.msgpack"
     sha = file_sha256(shipped)
     assert json.loads((tmp_path / "pub" / "pretrain" / "ensemble.json").read_text()) == {

@@ -1,0 +1,45 @@
+"""`upq_jax.compile_cache`: the persistent cache goes where it is asked, with a size limit, so that
+JAX locks the folder around each entry (processes sharing it never read a half-written entry);
+UPQ_JAX_NO_CACHE=1 turns it off. In fresh processes: the suite's own cache is configured already."""
+
+import json
+import os
+import subprocess
+import sys
+
+CODE = """
+import json, os, sys
+import jax, jax.numpy as jnp
+import upq_jax
+from upq_jax.compile_cache import MAX_BYTES
+where = upq_jax.enable_compilation_cache(sys.argv[1])
+out = {"where": str(where), "dir": jax.config.jax_compilation_cache_dir,
+       "max_size": jax.config.jax_compilation_cache_max_size, "limit": MAX_BYTES}
+if where is not None:
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0)  # this tiny program is cached too
+    jax.jit(lambda x: jnp.sin(x) * 2)(jnp.ones(3)).block_until_ready()
+    out["files"] = sorted(os.listdir(where))
+print(json.dumps(out))
+"""
+
+
+def _run(folder, **env):
+    run_env = {k: v for k, v in os.environ.items()  # without the suite's own cache settings
+               if k not in ("UPQ_JAX_CACHE_DIR", "UPQ_JAX_NO_CACHE") and not k.startswith(("JAX_COMPILATION_CACHE",
+                                                                                          "JAX_PERSISTENT_CACHE"))}
+    res = subprocess.run([sys.executable, "-c", CODE, str(folder)], capture_output=True, text=True,
+                         env={**run_env, "JAX_PLATFORMS": "cpu", **env}, check=True)
+    return json.loads(res.stdout.strip().splitlines()[-1])
+
+
+def test_the_cache_is_limited_so_that_jax_locks_its_folder(tmp_path):
+    out = _run(tmp_path / "cache")
+    assert out["where"] == out["dir"] == str(tmp_path / "cache")
+    assert out["max_size"] == out["limit"] > 0
+    assert ".lockfile" in out["files"]  # JAX's lock, taken around the entry it wrote
+    assert any(f.endswith("-cache") for f in out["files"])
+
+
+def test_upq_jax_no_cache_turns_it_off(tmp_path):
+    out = _run(tmp_path / "cache", UPQ_JAX_NO_CACHE="1")
+    assert out["where"] == "None" and not (tmp_path / "cache").exists()
