@@ -211,7 +211,8 @@ MUTANTS = [
       "with jax.default_device(_device(where)):", "with jax.default_device(None):",
       ("test_generate.py::test_the_behaviour_policy_runs_on_the_cpu_beside_c_mujoco",)),
     M("dataset-policy-by-xla-matmul", "swap", "data/generate/rollout.py",
-      'actor = fixed_order_actor if env.backend == "mujoco" else spec.actor_apply', "actor = spec.actor_apply",
+      "actor = fixed_order_actor if machine_independent(env.backend) else spec.actor_apply",
+      "actor = spec.actor_apply",
       ("test_generate.py::test_the_rollout_samples_from_the_fixed_order_policy",)),
     M("fixed-order-dense-as-a-matmul", "swap", "data/generate/rollout.py",
       "    out, _ = jax.lax.scan(add, jnp.broadcast_to(bias, (x.shape[0],) + bias.shape), (x.T, kernel))\n"

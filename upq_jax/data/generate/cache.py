@@ -11,7 +11,7 @@ import h5py
 import jax
 import numpy as np
 
-from upq_jax.data.generate.rollout import effective_num_envs
+from upq_jax.data.generate.rollout import effective_num_envs, machine_independent
 from upq_jax.data.policies import PolicyNotFoundError, load_policy, load_replay_record
 from upq_jax.envs import D4RL_SIZES, dataset_size, parse_task
 
@@ -27,7 +27,7 @@ def policy_device(backend: str) -> str:
     so the rows are the same whatever accelerator the machine has (its matmuls, TF32 on a GPU,
     would change their last bits, and the rollouts diverge from there); beside MJX on the
     default device, with the physics."""
-    return "cpu" if backend == "mujoco" else jax.default_backend()
+    return "cpu" if machine_independent(backend) else jax.default_backend()
 
 
 def read_metadata(path: Path) -> dict[str, Any]:

@@ -76,6 +76,13 @@ def fixed_order_actor(params, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
     return mu, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
 
+def machine_independent(backend: str) -> bool:
+    """Whether a build with this env backend is meant to give the same rows on every machine: C
+    MuJoCo (physics on the host; the policy then runs on the CPU, `cache.policy_device`, in
+    `fixed_order_actor`'s fixed order). MJX's rows depend on the accelerator anyway."""
+    return backend == "mujoco"
+
+
 def _exact_state(env) -> bool:
     """The mujoco backend exposes its exact float64 state (`qpos_qvel_f64` on the host)."""
     return env.backend == "mujoco" and hasattr(env.impl, "qpos_qvel_f64")
@@ -88,8 +95,7 @@ def _chunk_fn(env, spec, num_envs: int, chunk: int) -> Callable:
     if cache_key in _FNS:
         return _FNS[cache_key]
     exact = _exact_state(env)
-    # C MuJoCo's rows are meant to be the same on every machine; MJX's depend on the device anyway
-    actor = fixed_order_actor if env.backend == "mujoco" else spec.actor_apply
+    actor = fixed_order_actor if machine_independent(env.backend) else spec.actor_apply
 
     def body(carry, xs):
         state, params, act_key = carry
