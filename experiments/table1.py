@@ -77,6 +77,7 @@ from upq_jax.pipeline.folder import stage_devices
 from upq_jax.pipeline.plots import plot_figure2
 from upq_jax.pipeline.publish import PublishError, publish
 from upq_jax.pipeline.report import comparable, overrides, same_protocol, superseded
+from upq_jax.pipeline.restore import pretraining_differences
 
 BETAS = (0.1, 0.01, 0.001, 0.0)
 LAST = 10  # evaluations averaged in last10_mean
@@ -318,9 +319,8 @@ def take_up(folder: Path, run_dir: Path, preset: str, extra: list[str], ensemble
     own = (run_dir / "pretrain").exists() and not (run_dir / "pretrain" / "restored.json").exists()
     if own or any(x.startswith("--pretrain.") for x in extra):  # (a restored one resumes with the same options)
         return None
-    theirs = json.loads((folder / "config.json").read_text()).get("pretrain") or {}
-    mine = json.loads(json.dumps(C.to_dict(C.preset(preset)[1])))
-    changed = {f"pretrain.{k}": theirs.get(k) for k in set(mine) | set(theirs) if theirs.get(k) != mine.get(k)}
+    differ = pretraining_differences(json.loads((folder / "config.json").read_text()), C.preset(preset)[1])
+    changed = {f"pretrain.{k}": there for k, (there, _) in differ.items()}
     if not same_protocol(changed):
         return None
     options = ["--pretrained-from", str(folder)]

@@ -95,12 +95,13 @@ def _write_folder(src: Path, new: Path, stages: list[str]) -> list[Path]:
     return written
 
 
-def _restored_from(src: Path, ens_dest: Path) -> bool:
-    """Whether `src`'s pretraining was restored from the file `ens_dest` as it is now."""
+def _restored_from(src: Path, ens_dest: Path) -> str | None:
+    """The sha256 of `ens_dest` if `src`'s pretraining was restored from that file as it is now."""
     rec = src / "pretrain" / "restored.json"
     if not (rec.is_file() and ens_dest.is_file()):
-        return False
-    return json.loads(rec.read_text()).get("sha256") == file_sha256(ens_dest)
+        return None
+    sha = file_sha256(ens_dest)
+    return sha if json.loads(rec.read_text()).get("sha256") == sha else None
 
 
 def publish(src: str | Path, dest: str | Path, ensembles: str | Path | None = None, force: bool = False) -> list[Path]:
@@ -129,9 +130,8 @@ def publish(src: str | Path, dest: str | Path, ensembles: str | Path | None = No
     ens_new = None
     try:
         if ens_dest is not None:  # first, so that an ensemble that cannot ship leaves dest as it was
-            if _restored_from(src, ens_dest):  # the shipped file itself: kept, byte for byte
-                ens_sha = file_sha256(ens_dest)
-            else:
+            ens_sha = _restored_from(src, ens_dest)  # the shipped file itself: kept, byte for byte
+            if ens_sha is None:
                 ens_new = drop_target_critics(ens_src, ens_dest.with_name(ens_dest.name + ".publishing"), half=True)
                 ens_sha = file_sha256(ens_new)
         written = _write_folder(src, new, stages)

@@ -52,9 +52,12 @@ def _read(path: Path) -> dict:
         raise RestoreError(f"{path}: cannot be read ({e})") from None
 
 
-def _plain(obj):
-    """Settings as config.json holds them (tuples as lists)."""
-    return json.loads(json.dumps(obj))
+def pretraining_differences(config: dict, pretrain: C.PretrainConfig) -> dict[str, tuple]:
+    """The fields in which a results folder's pretraining settings (its config.json, `config`)
+    differ from `pretrain`: field -> (there, here), every field compared."""
+    theirs = config.get("pretrain") or {}
+    mine = json.loads(json.dumps(C.to_dict(pretrain)))  # as config.json holds them (tuples as lists)
+    return {k: (theirs.get(k), mine.get(k)) for k in sorted(set(mine) | set(theirs)) if theirs.get(k) != mine.get(k)}
 
 
 def check_published(published: Path, st: Stages, info: DatasetInfo, ensembles: Path) -> tuple[dict, Path, str]:
@@ -65,11 +68,10 @@ def check_published(published: Path, st: Stages, info: DatasetInfo, ensembles: P
     config = _read(published / "config.json")
     if config.get("task") != st.task:
         raise RestoreError(f"--pretrained-from {published}: a {config.get('task')} folder, not {st.task}")
-    mine, theirs = _plain(C.to_dict(st.pretrain)), config.get("pretrain") or {}
-    differ = sorted(k for k in set(mine) | set(theirs) if mine.get(k) != theirs.get(k))
+    differ = pretraining_differences(config, st.pretrain)
     if differ:
         raise RestoreError(f"--pretrained-from {published}: its pretraining differs from this run's in "
-                           + ", ".join(f"{k} ({theirs.get(k)!r} there, {mine.get(k)!r} here)" for k in differ)
+                           + ", ".join(f"{k} ({there!r} there, {here!r} here)" for k, (there, here) in differ.items())
                            + "; pass the same --pretrain options or pretrain here")
     before = _read(published / "pretrain" / "stage.json").get("data") or {}
     here = data_fingerprint(info)
