@@ -76,7 +76,7 @@ from upq_jax.pipeline.ensembles import ENV_VAR, ensemble_dir
 from upq_jax.pipeline.folder import stage_devices
 from upq_jax.pipeline.plots import plot_figure2
 from upq_jax.pipeline.publish import PublishError, publish
-from upq_jax.pipeline.report import comparable, overrides, same_protocol, superseded
+from upq_jax.pipeline.report import comparable, overrides, same_protocol, sample_std, superseded
 from upq_jax.pipeline.restore import pretraining_differences
 
 BETAS = (0.1, 0.01, 0.001, 0.0)
@@ -138,7 +138,7 @@ def _cell(task: str, method: str, final: np.ndarray | None, last10: float | None
            "paper": paper, "paper_score": None if paper is None else round(float(normalized_score(task, paper)), 2)}
     if final is not None:
         row.update(return_mean=round(float(final.mean()), 2),
-                   return_std=round(float(final.std(ddof=1)), 2) if len(final) > 1 else None,
+                   return_std=None if len(final) < 2 else round(sample_std(final), 2),
                    last10_mean=None if last10 is None else round(last10, 2),
                    score=round(float(normalized_score(task, final.mean())), 2), env_steps=env_steps)
     return {c: row.get(c) for c in COLUMNS}

@@ -66,6 +66,20 @@ def test_a_full_size_gpu_precision_ab_and_a_paper_row_take_over(tmp_path):
     s = summary.summarise(tmp_path)
     assert s["row_end_to_end_min"] == 13.0 and "hopper-medium" in s["row_end_to_end_min_source"]
     assert s["device"] == "GPU-B"
+    assert s["cql_4x1M_min"] == 8.0  # a row that does not say its stages' precisions times only itself
+    # a row's stages at today's default precisions are the whole-stage figures; the ratio stays the A/B's
+    stages = {"pretrain_s": 420.0, "finetune_s": 540.0}
+    _write(tmp_path, "row.json", {**header, "preset": "paper", "task": "hopper-medium", "wall_s": 1000.0, **stages,
+                                  "pretrain_precision": CQL_DEFAULT, "finetune_precision": FT_DEFAULT})
+    s = summary.summarise(tmp_path)
+    assert (s["cql_4x1M_min"], s["finetune_16x200_min"], s["finetune_16_over_1"]) == (7.0, 9.0, 1.8)
+    assert s["cql_4x1M_min_source"].endswith("its pretraining stage")
+    assert s["finetune_16x200_min_source"].endswith("its fine-tuning stage")
+    other = "bfloat16-activations" if CQL_DEFAULT != "bfloat16-activations" else "default"
+    _write(tmp_path, "row.json", {**header, "preset": "paper", "task": "hopper-medium", "wall_s": 1000.0, **stages,
+                                  "pretrain_precision": other, "finetune_precision": FT_DEFAULT})
+    s = summary.summarise(tmp_path)
+    assert (s["cql_4x1M_min"], s["finetune_16x200_min"]) == (8.0, 9.0)  # not at the default: the A/B's
 
 
 def test_precision_ab_measurements_give_the_newest_full_size_gpu_figures(tmp_path):

@@ -369,6 +369,35 @@ def test_eval_site_choices(monkeypatch):
         P_.eval_site(dataclasses.replace(pre, eval_on="host"))
 
 
+def test_summary_rows_match_table1s_definitions(tmp_path):
+    """A fine-tuning row's spread is the sample std over seeds (ddof 1) and its last-10 mean each
+    seed's mean of its last ten evaluations, as experiments/table1.py tabulates them; one seed
+    has no spread."""
+    from upq_jax import pipeline as P_
+
+    rng = np.random.default_rng(0)
+    out = tmp_path / "hopper-medium"
+    (out / "finetune").mkdir(parents=True)
+    runs = [{"beta": b, "seed": s} for s in range(3) for b in (0.01, 0.0)] + [{"beta": 0.1, "seed": 0}]
+    (out / "finetune" / "stage.json").write_text(json.dumps({"runs": runs}))
+    ret = rng.normal(2000.0, 300.0, (14, len(runs)))  # 14 evaluations x 7 runs
+    (out / "finetune" / "metrics.jsonl").write_text("".join(
+        json.dumps({"epoch": t, "return": list(ret[t]), "eval_env_steps": [1000 * t] * len(runs)}) + "\n"
+        for t in range(14)))
+    s, curves = P_.summarize(out, "hopper-medium", "paper", device="test-device")
+    rows = {r["method"]: r for r in s["table"]}
+    for method, cols in (("UPQ b=0.01", [0, 2, 4]), ("Off2OnRL", [1, 3, 5])):
+        r = rows[method]
+        assert r["n"] == 3 and r["return_mean"] == pytest.approx(ret[-1, cols].mean())
+        assert r["return_std"] == pytest.approx(ret[-1, cols].std(ddof=1))
+        assert r["last10_mean"] == pytest.approx(np.mean([ret[-10:, c].mean() for c in cols]))
+        assert curves[method][1].shape == (3, 14)
+    single = rows["UPQ b=0.1"]
+    assert single["n"] == 1 and single["return_std"] is None
+    text = P_.format_table(s)
+    assert f"| UPQ b=0.1 | {ret[-1, 6]:.1f} (n=1) |" in text and "mean of last 10 evals" in text
+
+
 def test_summary_of_a_folder_with_pretraining_only(tmp_path):
     """Before fine-tuning evaluates, a folder's table is the CQL row (Table 1's CQL column);
     more seeds keep a paper-preset run comparable, a shorter pretraining does not."""
@@ -394,6 +423,7 @@ def test_summary_of_a_folder_with_pretraining_only(tmp_path):
     assert curves == {} and s["env_steps"] == 0 and s["comparable"] and s["overrides"] == {"finetune.seeds": 2}
     (row,) = s["table"]
     assert row["method"] == "CQL" and row["return_mean"] == 1100.0 and row["paper"] == 3142.1
+    assert row["return_std"] == pytest.approx(np.std([1000.0, 1200.0], ddof=1))  # the sample std, as table1.py's
     assert P_.preset_label(s) == "paper, finetune.seeds=2"
     short = summary(dataclasses.replace(pre, epochs=10))[0]
     assert not short["comparable"] and P_.preset_label(short) == "paper (modified)"

@@ -16,7 +16,9 @@ measures yet is null, with its source null.
 - `finetune_16_over_1`: that 16-run epoch over the 1-run epoch of the same record, each at
   the evaluation site the pipeline picks for its run count.
 - `row_end_to_end_min`: one task's whole row (`make run`, paper settings, 4 seeds) as row.json
-  records it.
+  records it. Its pretraining and fine-tuning stages, where they ran at today's default
+  precisions, give `cql_4x1M_min` and `finetune_16x200_min` instead (the whole stages of a real
+  run: compilation, checkpoints and the evaluations of improving policies included).
 - `device`: the GPU of the records (a list where they differ).
 """
 
@@ -121,10 +123,16 @@ def _from_finetune(rec: dict | None) -> dict:
 
 
 def _from_row(rec: dict | None) -> dict:
+    """The whole row, and each of its stages that ran at today's default precision."""
     if rec is None or rec.get("platform") != "gpu" or rec.get("preset") != "paper":
         return {}
-    return {"row_end_to_end_min": (rec["wall_s"] / 60, f"row.json ({rec['date']}, {rec['commit']}): {rec['task']}",
-                                   rec["device"])}
+    src = f"row.json ({rec['date']}, {rec['commit']}): {rec['task']}"
+    out = {"row_end_to_end_min": (rec["wall_s"] / 60, src, rec["device"])}
+    if rec.get("pretrain_s") and rec.get("pretrain_precision") == PretrainConfig().precision:
+        out["cql_4x1M_min"] = (rec["pretrain_s"] / 60, f"{src}, its pretraining stage", rec["device"])
+    if rec.get("finetune_s") and rec.get("finetune_precision") == FinetuneConfig().precision:
+        out["finetune_16x200_min"] = (rec["finetune_s"] / 60, f"{src}, its fine-tuning stage", rec["device"])
+    return out
 
 
 FIGURES = ("cql_4x1M_min", "finetune_16x200_min", "finetune_16_over_1", "row_end_to_end_min")
