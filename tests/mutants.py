@@ -199,6 +199,13 @@ MUTANTS = [
       "(actor, obs[: n * e].reshape(n, e, -1))", "(actor, obs[: n * e].reshape(e, n, -1).swapaxes(0, 1))", EVAL),
     M("pretrain-eval-rows-swapped", "swap", "training/pretrain.py",
       "return ret[: n * e].reshape(n, e), ret[n * e :]", "return ret[e:].reshape(n, e), ret[:e]", EVAL),
+    # ---- training/runner.py (evaluations that run on behind the epochs)
+    M("checkpoint-before-the-running-evaluation", "drop", "training/runner.py",
+      "settle(block=save or done == loop.n_epochs)", "settle(block=done == loop.n_epochs)",
+      ("test_runner.py::test_a_checkpoint_and_ctrl_c_wait_for_the_running_evaluation",)),
+    M("late-evaluation-not-rewritten", "drop", "training/runner.py",
+      "metrics_file.write(rows, since=dirty)", "metrics_file.write(rows)",
+      ("test_runner.py::test_a_running_evaluation_lets_the_next_epochs_train_and_lands_in_its_row",)),
     # ---- pipeline/restore.py (a published pretraining taken up again)
     M("restore-on-other-data", "drop", "pipeline/restore.py",
       "    if any(before.get(k) != here[k] for k in SAME_DATA):", "    if False:",

@@ -3,6 +3,7 @@
 import json
 import os
 import signal
+import time
 
 import jax
 import jax.numpy as jnp
@@ -118,3 +119,115 @@ def test_metrics_file_equals_a_full_rewrite_as_rows_grow_and_merge(tmp_path):
         rows.append({"epoch": e + 1, "loss": np.float32(e) / 3})
         f.write(rows)
         assert read_jsonl(tmp_path / "m.jsonl") == json.loads(json.dumps(rows, default=float))
+
+
+# ------------------------------------------------- evaluations that run on behind the epochs
+
+
+def _host_eval_loop(path, n_epochs, log, worker=None, ckpt_every=100, interrupt_at=None, on_row=None, every=2,
+                    lag=2):
+    """Pretraining's shape: the state after e epochs (e = every, 2 every, ...) is evaluated beside
+    epoch e + 1 and later ones; with a `worker`, its evaluation is a Future that finishes only
+    once epoch e + lag has started (or after 1 s, when the loop waits for it), else a dict at once."""
+    started = []
+
+    def evaluate(w, e):
+        if worker is not None:
+            deadline = time.monotonic() + 1.0
+            while len(started) < e + lag + 1 and time.monotonic() < deadline:
+                time.sleep(0.005)
+        log.append(("evaluated", e))
+        return {"return": [float(w.sum()), float(w.sum()) + 1.0]}
+
+    def epoch_fn(state, e):
+        started.append(e)
+        if e == interrupt_at:
+            raise KeyboardInterrupt
+        log.append(("epoch", e))
+        prior = None
+        if e > 0 and e % every == 0:
+            w = np.asarray(state["w"])
+            prior = worker.submit(evaluate, w, e) if worker is not None else evaluate(w, e)
+        w = state["w"] + jax.random.normal(jax.random.fold_in(jax.random.key(0), e), state["w"].shape)
+        m = {"loss": np.float32(jnp.sum(w**2))}
+        return {"w": w}, m if prior is None else {**m, "prior_eval": prior}
+
+    return runner.EpochLoop(name="toy", n_epochs=n_epochs, steps_per_epoch=10, epoch_fn=epoch_fn,
+                            eval_fn=lambda s, e: {"return": [float(s["w"].sum()), float(s["w"].sum()) + 1.0]},
+                            eval_every=every, deferred_eval=True, checkpointer=Checkpointer(path / "ckpt"),
+                            ckpt_every=ckpt_every, metrics_path=path / "m.jsonl", progress=False, on_row=on_row)
+
+
+def _no_wall(rows):
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rows]
+
+
+def test_a_running_evaluation_lets_the_next_epochs_train_and_lands_in_its_row(tmp_path):
+    from concurrent.futures import ThreadPoolExecutor
+
+    seen_sync, seen_async, log_sync, log_async = [], [], [], []
+    runner.run(_host_eval_loop(tmp_path / "sync", 10, log_sync, on_row=seen_sync.append, every=4),
+               {"w": jnp.zeros(3)})
+    with ThreadPoolExecutor(1) as worker:  # the evaluation after 4 epochs lands 3 epochs later
+        _, rows = runner.run(_host_eval_loop(tmp_path / "async", 10, log_async, worker, on_row=seen_async.append,
+                                             every=4, lag=3), {"w": jnp.zeros(3)})
+    assert log_async.index(("epoch", 6)) < log_async.index(("evaluated", 4))  # epochs went on meanwhile
+    assert log_sync.index(("evaluated", 4)) < log_sync.index(("epoch", 5))
+    written = read_jsonl(tmp_path / "async" / "m.jsonl")
+    assert _no_wall(written) == _no_wall(read_jsonl(tmp_path / "sync" / "m.jsonl"))  # the same rows
+    assert [r["epoch"] for r in written if "return" in r] == [4, 8, 10] and written == rows
+    assert [r["epoch"] for r in seen_async] == list(range(1, 11)) and seen_async == written  # in order, complete
+    log = []  # an evaluation slower than the gap to the next: the loop waits before taking that one in
+    with ThreadPoolExecutor(1) as worker:
+        runner.run(_host_eval_loop(tmp_path / "slow", 6, log, worker, every=2, lag=5), {"w": jnp.zeros(3)})
+    assert log.index(("evaluated", 2)) < log.index(("epoch", 5))
+
+
+def test_a_checkpoint_and_ctrl_c_wait_for_the_running_evaluation(tmp_path, monkeypatch):
+    from concurrent.futures import ThreadPoolExecutor
+
+    full, rows_full = runner.run(_host_eval_loop(tmp_path / "a", 7, []), {"w": jnp.zeros(3)})
+    real_save, at_save = Checkpointer.save, {}
+
+    def save(self, step, *a, **k):  # what the metrics file holds when each checkpoint is written
+        at_save[step] = read_jsonl(tmp_path / "b" / "m.jsonl")
+        return real_save(self, step, *a, **k)
+
+    monkeypatch.setattr(Checkpointer, "save", save)
+    with ThreadPoolExecutor(1) as worker, pytest.raises(runner.Interrupted, match="after 5 of 7 epochs"):
+        # epoch index 2's evaluation is still running when the checkpoint after 3 epochs is written;
+        # index 4's when Ctrl-C comes at index 5
+        runner.run(_host_eval_loop(tmp_path / "b", 7, [], worker, ckpt_every=3, interrupt_at=5), {"w": jnp.zeros(3)})
+    assert sorted(at_save) == [3, 5]
+    assert "return" in at_save[3][1] and at_save[3][1]["epoch"] == 2  # in its row before the checkpoint
+    assert "return" in at_save[5][3] and at_save[5][3]["epoch"] == 4
+    with ThreadPoolExecutor(1) as worker:
+        resumed, _ = runner.run(_host_eval_loop(tmp_path / "b", 7, [], worker, ckpt_every=3), {"w": jnp.zeros(3)},
+                                resume=True)
+    np.testing.assert_array_equal(full["w"], resumed["w"])
+    assert _no_wall(read_jsonl(tmp_path / "b" / "m.jsonl")) == _no_wall(rows_full)
+
+
+def test_a_non_finite_running_evaluation_names_its_epoch(tmp_path):
+    from concurrent.futures import Future
+
+    def epoch_fn(state, e):
+        prior = Future()
+        prior.set_result({"return": float("nan") if e == 2 else 1.0})
+        return state + 1, {"loss": np.float32(e), "prior_eval": prior}
+
+    loop = runner.EpochLoop(name="toy", n_epochs=4, steps_per_epoch=1, epoch_fn=epoch_fn, deferred_eval=True,
+                            eval_fn=lambda s, e: {"return": 1.0}, metrics_path=tmp_path / "m.jsonl", progress=False)
+    with pytest.raises(runner.TrainingDiverged, match="non-finite return in the evaluation after epoch 2"):
+        runner.run(loop, jnp.zeros(()))
+
+
+def test_metrics_file_rewrites_an_older_row_from_since(tmp_path):
+    f = MetricsFile(tmp_path / "m.jsonl", tail=2)
+    rows = [{"epoch": e} for e in range(8)]
+    f.write(rows)
+    rows[2]["return"] = 5.0  # older than the tail: written only when named
+    f.write(rows)
+    assert "return" not in read_jsonl(tmp_path / "m.jsonl")[2]
+    f.write(rows, since=2)
+    assert read_jsonl(tmp_path / "m.jsonl") == rows

@@ -166,16 +166,16 @@ def write_json(path: str | os.PathLike, obj) -> Path:
 class MetricsFile:
     """A JSON-lines file of a growing list of rows, rewritten atomically on every `write`.
 
-    Only the last `tail` rows are serialised again (an epoch loop changes nothing older: it
-    appends a row and may merge an evaluation into the one before), so a write costs the
-    same JSON work at row 1000 as at row 1.
+    Only the last `tail` rows are serialised again (an epoch loop appends a row and may merge
+    an evaluation into the one before), and from row `since` on where an older one changed, so
+    a write costs the same JSON work at row 1000 as at row 1.
     """
 
     def __init__(self, path: str | os.PathLike, tail: int = 3):
         self.path, self.tail, self._lines = Path(path), tail, []
 
-    def write(self, rows: list[dict]) -> Path:
-        keep = min(len(self._lines), max(len(rows) - self.tail, 0))
+    def write(self, rows: list[dict], since: int | None = None) -> Path:
+        keep = min(len(self._lines), max(len(rows) - self.tail, 0), len(rows) if since is None else since)
         self._lines[keep:] = [json.dumps(r, default=_jsonable) + "\n" for r in rows[keep:]]
         return write_atomic(self.path, "".join(self._lines))
 

@@ -79,7 +79,8 @@ def stage_pretrain(st: Stages, dataset: Dataset, info: DatasetInfo, log: Log = p
         return eval_row(eval_fn(states.actor, jax.random.fold_in(k_eval, e)))
 
     def epoch(states, e):
-        # the agents after e epochs are evaluated beside (host) or before (device) epoch e + 1
+        # the agents after e epochs are evaluated before epoch e + 1 (device) or beside epoch e + 1
+        # and the next ones (host: the runner merges the evaluation when it is done)
         due = e > 0 and e % cfg.eval_every == 0
         if due and worker is not None:
             prior = worker.submit(lambda a, k: eval_row(on_host(eval_fn, a, k)), states.actor,
@@ -90,7 +91,7 @@ def stage_pretrain(st: Stages, dataset: Dataset, info: DatasetInfo, log: Log = p
         states, m = epoch_fn(states, keys, dataset, hp)
         m = {k: np.asarray(v) for k, v in m.items()}
         if due:
-            m["prior_eval"] = prior.result() if worker is not None else prior
+            m["prior_eval"] = prior
         return states, m
 
     ckpt = Checkpointer(d / "ckpt")

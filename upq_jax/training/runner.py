@@ -10,6 +10,10 @@ parameters as an uninterrupted one.
 An epoch may also evaluate the state it starts from (fine-tuning plays those episodes during
 its collection): it returns them under ``metrics["prior_eval"]``, and they are merged into
 the previous epoch's row (epoch 0: a row of its own). The last state is evaluated by `eval_fn`.
+``prior_eval`` may also be a `concurrent.futures.Future` of that dict (an evaluation running on
+a host thread while the next epochs train): it is merged whenever it is done, at the latest
+before the next such evaluation is taken in, before each checkpoint, at the end and on Ctrl-C,
+so a checkpoint never leaves a row without its evaluation. Rows reach `on_row` in epoch order.
 """
 
 from __future__ import annotations
@@ -17,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable
+from concurrent.futures import Future
 from pathlib import Path
 from typing import Any
 
@@ -82,19 +87,59 @@ def run(loop: EpochLoop, state, resume: bool = False):
     last_ckpt = str(ckpt.path(start)) if (ckpt is not None and start > 0) else "none"
 
     metrics_file = MetricsFile(loop.metrics_path) if loop.metrics_path is not None else None
+    pending: dict[int, Future] = {}  # epoch -> the evaluation of the state after it, still running
+    placeholders: set[int] = set()  # epochs whose row holds nothing but that evaluation, yet to come
+    # rows already passed to on_row: a resumed deferred run passes its checkpoint's row again
+    completed = len(rows) - (1 if loop.deferred_eval and rows and rows[-1]["epoch"] == start else 0)
 
-    def record(row):
-        rows.append(row)
+    dirty: int | None = None  # the first row an evaluation changed since the last write
+
+    def write():
+        nonlocal dirty
         if metrics_file is not None:
-            metrics_file.write(rows)
+            metrics_file.write(rows, since=dirty)
+        dirty = None
 
-    def complete(row):
-        if loop.on_row is not None:
-            loop.on_row(dict(row))
+    def complete_up_to(last_epoch):
+        """Pass on the rows, in order, up to `last_epoch` and the first still awaiting an evaluation."""
+        nonlocal completed
+        while completed < len(rows) and rows[completed]["epoch"] <= last_epoch \
+                and rows[completed]["epoch"] not in pending:
+            if loop.on_row is not None:
+                loop.on_row(dict(rows[completed]))
+            completed += 1
+
+    def merge(epoch, prior):
+        nonlocal dirty
+        bad = _first_nonfinite(prior)
+        if bad is not None:
+            raise TrainingDiverged(f"{loop.name}: non-finite {bad} in the evaluation after epoch {epoch}; "
+                                   f"last checkpoint: {last_ckpt}")
+        at = next((i for i in range(len(rows) - 1, -1, -1) if rows[i]["epoch"] == epoch), None)
+        if at is None:  # epoch 0's evaluation: a row of its own
+            rows.append({"epoch": epoch, **_plain(prior), "wall_s": 0.0})
+            return
+        dirty = at if dirty is None else min(dirty, at)
+        if epoch in placeholders:  # that row of its own, held while its evaluation ran
+            placeholders.discard(epoch)
+            rows[at] = {"epoch": epoch, **_plain(prior), "wall_s": 0.0}
+        else:
+            rows[at].update(_plain(prior))
+
+    def settle(block):
+        """Merge the running evaluations that are done (all of them if `block`)."""
+        merged = False
+        for epoch in sorted(pending):
+            if block or pending[epoch].done():
+                merge(epoch, pending.pop(epoch).result())
+                merged = True
+        if merged:
+            write()
 
     if loop.eval_initial and start == 0 and loop.eval_fn is not None and not loop.deferred_eval:
-        record({"epoch": 0, **_plain(loop.eval_fn(state, 0)), "wall_s": 0.0})
-        complete(rows[-1])
+        rows.append({"epoch": 0, **_plain(loop.eval_fn(state, 0)), "wall_s": 0.0})
+        write()
+        complete_up_to(0)
 
     t0 = time.perf_counter() - (rows[-1].get("wall_s", 0.0) if rows else 0.0)  # wall time continues on resume
     bar = tqdm(total=loop.n_epochs, initial=start, desc=loop.name, unit="epoch",
@@ -104,39 +149,42 @@ def run(loop: EpochLoop, state, resume: bool = False):
         for epoch in range(start, loop.n_epochs):
             state, metrics = loop.epoch_fn(state, epoch)
             prior = metrics.pop("prior_eval", None)
-            bad = _first_nonfinite({**metrics, **(prior or {})})
+            bad = _first_nonfinite(metrics if isinstance(prior, Future) else {**metrics, **(prior or {})})
             if bad is not None:
                 first, last = epoch * loop.steps_per_epoch + 1, (epoch + 1) * loop.steps_per_epoch
                 raise TrainingDiverged(
                     f"{loop.name}: non-finite {bad} in epoch {epoch + 1} (update steps "
                     f"{first}-{last}); last checkpoint: {last_ckpt}"
                 )
-            if prior is not None:
-                prior = _plain(prior)
-                if rows and rows[-1]["epoch"] == epoch:
-                    rows[-1].update(prior)
-                else:
-                    rows.append({"epoch": epoch, **prior, "wall_s": 0.0})
-            before = rows[-1] if loop.deferred_eval and rows and rows[-1]["epoch"] == epoch else None
+            if isinstance(prior, Future):
+                settle(block=True)  # at most one evaluation runs behind the epochs
+                if not (rows and rows[-1]["epoch"] == epoch):
+                    rows.append({"epoch": epoch, "wall_s": 0.0})
+                    placeholders.add(epoch)
+                pending[epoch] = prior
+            elif prior is not None:
+                merge(epoch, prior)
             done = epoch + 1
             row = {"epoch": done, **_plain(metrics)}
             due = done == loop.n_epochs or (done % loop.eval_every == 0 and not loop.deferred_eval)
             if loop.eval_fn is not None and due:
                 row.update(_plain(loop.eval_fn(state, done)))
             row["wall_s"] = time.perf_counter() - t0
-            record(row)
-            if before is not None:  # its deferred evaluation is in now
-                complete(before)
-            if not loop.deferred_eval or done == loop.n_epochs:
-                complete(row)
+            rows.append(row)
+            save = ckpt is not None and (done % loop.ckpt_every == 0 or done == loop.n_epochs)
+            settle(block=save or done == loop.n_epochs)
+            write()
+            # with deferred evaluations, a row is complete once the next epoch has brought its own
+            complete_up_to(done if not loop.deferred_eval or done == loop.n_epochs else epoch)
             finished = (done, state)
-            if ckpt is not None and (done % loop.ckpt_every == 0 or done == loop.n_epochs):
+            if save:
                 last_ckpt = str(ckpt.save(done, state, {"epoch": done}))
             bar.update(1)
             if loop.postfix is not None:
                 bar.set_postfix(loop.postfix(rows), refresh=False)
     except KeyboardInterrupt:
         done, state = finished
+        settle(block=True)  # the rows up to the checkpoint below get their evaluations
         if ckpt is not None and done > 0:
             if ckpt.latest_step() != done:  # not saved yet (periodically, or before a resume)
                 ckpt.save(done, state, {"epoch": done})
