@@ -495,6 +495,9 @@ def test_devices_json_records_the_device_and_commit_of_each_resuming_process(tmp
     assert source_commit() == head
     assert source_commit(mark_dirty=True) == head + ("+dirty" if git("status", "--porcelain",
                                                                      "--untracked-files=no") else "")
+    from upq_jax.bench import record_header
+
+    assert record_header("x")["commit"] == source_commit(mark_dirty=True)  # benchmark records say it too
 
     class At:  # a checkpointer whose latest checkpoint is epoch `step`
         def __init__(self, step):

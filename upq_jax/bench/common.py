@@ -33,9 +33,10 @@ def device_info() -> dict:
 
 
 def record_header(bench: str) -> dict:
-    """The head of a benchmark record: its name, today's date, the checkout's short commit (None
-    outside a git checkout) and `device_info()`."""
-    return {"bench": bench, "date": datetime.date.today().isoformat(), "commit": source_commit(), **device_info()}
+    """The head of a benchmark record: its name, today's date, the checkout's short commit ("+dirty"
+    where tracked files differ from it; None outside a git checkout) and `device_info()`."""
+    return {"bench": bench, "date": datetime.date.today().isoformat(), "commit": source_commit(mark_dirty=True),
+            **device_info()}
 
 
 def time_fn(fn: Callable[[], object], repeats: int = 5) -> tuple[float, list[float]]:
