@@ -172,7 +172,17 @@ def collect(results: Path, preset: str) -> tuple[list[dict], dict, dict]:
             rows.append(_cell(task, method, *have.get(method, (None, None, None)), info))
         if task_curves:
             panels[task] = (task_curves, {m: paper_value(task, m) for m in task_curves})
+        elif "CQL" in have:  # a pretraining alone: its CQL cell, fine-tuning to come
+            panels[task] = pretraining_note(task, have["CQL"][0])
     return rows, panels, scores
+
+
+def pretraining_note(task: str, agents: np.ndarray) -> str:
+    """Figure 2's panel text for a task pretrained but not fine-tuned: its CQL cell and the paper's."""
+    spread = f" +- {agents.std(ddof=1):.0f}" if len(agents) > 1 else ""
+    paper = paper_value(task, "CQL")
+    return (f"CQL pretrained: {agents.mean():.0f}{spread} (n={len(agents)})"
+            + (f"\n[paper {paper:.0f}]" if paper is not None else "") + "\nfine-tuning not run yet")
 
 
 def _rliable():

@@ -195,10 +195,16 @@ def test_aggregate_iqm_and_mean_match_numpy_on_the_same_scores(results):
 
 def test_figure2_has_twelve_panels(results):
     fig = results["res"]["figure"]
-    label = {"walker2d-medium-replay": "walker2d-medium-replay (superseded)"}
+    label = {t: f"{t} (superseded)" for t in ("walker2d-medium-replay", "halfcheetah-random")}
     assert [ax.get_title() for ax in fig.axes] == [label.get(t, t) for t in TASKS]
     empty = [ax.get_title() for ax in fig.axes if any(t.get_text() == "not run yet" for t in ax.texts)]
-    assert sorted(empty) == sorted(set(TASKS) - {"hopper-medium-replay", "walker2d-medium", "walker2d-medium-replay"})
+    assert sorted(empty) == sorted(set(TASKS) - {"hopper-medium-replay", "walker2d-medium", "walker2d-medium-replay",
+                                                 "halfcheetah-random"})
+    # a pretraining alone shows its CQL cell: mean +- sample std over the agents, the paper's beside it
+    (note,) = [t.get_text() for ax in fig.axes if ax.get_title() == label["halfcheetah-random"] for t in ax.texts]
+    agents = results["data"]["halfcheetah-random"][1]
+    assert note == (f"CQL pretrained: {agents.mean():.0f} +- {agents.std(ddof=1):.0f} (n=4)\n"
+                    f"[paper {paper_value('halfcheetah-random', 'CQL'):.0f}]\nfine-tuning not run yet")
     assert (results["out"] / "figure2.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

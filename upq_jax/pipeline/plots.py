@@ -1,6 +1,7 @@
 """Training curves like the paper's Figure 2: return vs online environment steps, one line per
 method (the mean over seeds), shaded by the sample standard deviation over seeds (mean +- std);
-a panel without data says "not run yet". Written atomically as PNG."""
+a panel without curves says "not run yet" or what it is given instead (e.g. a pretraining's
+result). Written atomically as PNG."""
 
 from __future__ import annotations
 
@@ -13,7 +14,8 @@ from upq_jax.checkpoint import write_atomic
 from upq_jax.envs import TASKS
 
 Curves = dict[str, tuple[np.ndarray, np.ndarray]]  # method -> (env_steps [T], returns [S, T]; NaN: not evaluated)
-Panel = tuple[Curves, dict[str, float] | None] | None  # (curves, reference levels drawn dashed) or None: no data
+# (curves, reference levels drawn dashed); a note shown in an empty panel; or None: "not run yet"
+Panel = tuple[Curves, dict[str, float] | None] | str | None
 
 
 def _thousands(x: float, _pos=None) -> str:
@@ -51,7 +53,7 @@ def _draw(ax, curves: Curves, title: str, reference: dict[str, float] | None, co
 
 def figure_panels(panels: dict[str, Panel], ncols: int = 3):
     """A matplotlib Figure with one axis per panel title, in order; one colour per method in
-    every panel; a None panel is an empty axis saying "not run yet"."""
+    every panel; a None panel is an empty axis saying "not run yet", a str panel one saying that."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -62,20 +64,21 @@ def figure_panels(panels: dict[str, Panel], ncols: int = 3):
     nrows = -(-n // ncols)
     fig, axes = plt.subplots(nrows, ncols, figsize=(4.4 * ncols, 3.3 * nrows), dpi=120, squeeze=False)
     palette = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-    methods = dict.fromkeys(m for p in panels.values() if p for m in p[0])
+    methods = dict.fromkeys(m for p in panels.values() if p and not isinstance(p, str) for m in p[0])
     color = {m: palette[i % len(palette)] for i, m in enumerate(methods)}
     for ax, (title, panel) in zip(axes.flat, panels.items(), strict=False):
-        if panel:
+        if panel and not isinstance(panel, str):
             _draw(ax, panel[0], title, panel[1], color)
         else:
             ax.set_title(title, fontsize=9)
-            ax.text(0.5, 0.5, "not run yet", ha="center", va="center", transform=ax.transAxes, alpha=0.6)
+            ax.text(0.5, 0.5, panel or "not run yet", ha="center", va="center", transform=ax.transAxes, alpha=0.6,
+                    fontsize=8 if panel else None)
             ax.set_xticks([])
             ax.set_yticks([])
     for ax in list(axes.flat)[n:]:
         fig.delaxes(ax)
     notes = ["shaded: mean +- std over seeds"]
-    if any(p and p[1] for p in panels.values()):
+    if any(p and not isinstance(p, str) and p[1] for p in panels.values()):
         notes.append("dashed: paper, Table 1")
     fig.text(0.995, 0.005, "; ".join(notes), ha="right", va="bottom", fontsize=7, alpha=0.7)
     fig.tight_layout(rect=(0, 0.015, 1, 1))
@@ -96,7 +99,8 @@ def plot_panels(panels: dict[str, Panel], path: str | Path, ncols: int = 3) -> P
 
 def plot_figure2(panels: dict[str, Panel], path: str | Path, labels: dict[str, str] | None = None):
     """The paper's Figure 2: the 12 tasks (rows random / medium / medium-replay / medium-expert,
-    columns halfcheetah / hopper / walker2d); tasks missing from `panels` say "not run yet";
+    columns halfcheetah / hopper / walker2d); tasks missing from `panels` say "not run yet", a
+    str panel says that text (e.g. a pretraining alone);
     `labels` titles a task's panel otherwise than by its name. Writes `path` and returns the Figure."""
     labels = labels or {}
     fig = figure_panels({labels.get(task, task): panels.get(task) for task in TASKS}, ncols=3)
