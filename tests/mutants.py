@@ -206,12 +206,16 @@ MUTANTS = [
     M("late-evaluation-not-rewritten", "drop", "training/runner.py",
       "metrics_file.write(rows, since=dirty)", "metrics_file.write(rows)",
       ("test_runner.py::test_a_running_evaluation_lets_the_next_epochs_train_and_lands_in_its_row",)),
+    M("fingerprint-hashes-the-data-path", "swap", "pipeline/folder.py",
+      "return C.fingerprint(cfg, data_identity(data)), C.fingerprint(cfg, data)",
+      "return C.fingerprint(cfg, data), C.fingerprint(cfg, data)",
+      ("test_pipeline.py::test_the_same_data_elsewhere_is_the_same_stage_and_older_fingerprints_count",)),
     # ---- pipeline/restore.py (a published pretraining taken up again)
     M("restore-on-other-data", "drop", "pipeline/restore.py",
       "    if any(before.get(k) != here[k] for k in SAME_DATA):", "    if False:",
       ("test_restore.py::test_refuses_what_is_not_this_runs_pretraining",)),
     M("restore-keeps-the-published-fingerprint", "swap", "pipeline/restore.py",
-      "    fp = C.fingerprint(st.pretrain, data)", "    fp = done.get(\"fingerprint\")",
+      "    fp = pretrain_fingerprints(st.pretrain, data)[0]", "    fp = done.get(\"fingerprint\")",
       ("test_restore.py::test_restores_the_records_and_the_ensemble_under_this_runs_fingerprint",)),
     # ---- data/generate (dataset generation)
     M("dataset-policy-on-the-default-device", "state", "data/generate/recipes.py",

@@ -1,6 +1,7 @@
 """End to end through the CLI (preset `test`): results folder, caching, resume, user errors."""
 
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -333,6 +334,54 @@ def test_a_stage_made_otherwise_is_never_overwritten_without_force(tmp_path, hop
     assert rc == 0 and "--force: removing" in cap.out
     assert json.loads((out / "pretrain" / "stage.json").read_text())["data"]["path"] == str(other)
     assert (out / "pretrain" / "done.json").read_text() != done
+
+
+def test_the_same_data_elsewhere_is_the_same_stage_and_older_fingerprints_count(tmp_path, hopper_file, capsys):
+    """A dataset's path is not part of a stage's fingerprint (the same rows in another folder or
+    on another machine), an ensemble's bytes are (not its path or modification time), and a stage
+    fingerprinted the older way (with the paths) is taken as the same stage."""
+    import dataclasses
+
+    from upq_jax import config as C
+    from upq_jax.pipeline import folder as F_
+
+    out = tmp_path / "res"
+    base = ["run", "--task", "hopper-medium", "--preset", "test", "--no-progress", "--out", str(out)]
+    assert run(base + ["--data.dataset", str(hopper_file)], capsys)[0] == 0
+    moved = tmp_path / "elsewhere" / "hopper_medium-v2.hdf5"
+    moved.parent.mkdir()
+    shutil.copyfile(hopper_file, moved)
+    rc, cap = run(base + ["--data.dataset", str(moved)], capsys)
+    assert rc == 0 and "[pretrain] done already" in cap.out and "[finetune] done already" in cap.out, cap.err
+
+    pre, fine = C.preset("test")[1:]
+    data = {"source": "generated", "path": "/a/x.hdf5", "n": 10, "return_mean": 1.5}
+    fp, legacy = F_.pretrain_fingerprints(pre, data)
+    assert fp == F_.pretrain_fingerprints(pre, {**data, "path": "/b/x.hdf5"})[0] != legacy
+    assert fp != F_.pretrain_fingerprints(pre, {**data, "n": 11})[0]
+    assert fp != F_.pretrain_fingerprints(dataclasses.replace(pre, epochs=pre.epochs + 1), data)[0]
+    a, b = tmp_path / "a.msgpack", tmp_path / "b.msgpack"
+    a.write_bytes(b"ensemble")
+    b.write_bytes(b"ensemble")
+    os.utime(b, (1, 1))
+    assert F_.finetune_fingerprints(fine, data, a)[0] == F_.finetune_fingerprints(fine, data, b)[0]
+    b.write_bytes(b"ensemblf")
+    assert F_.finetune_fingerprints(fine, data, a)[0] != F_.finetune_fingerprints(fine, data, b)[0]
+
+    logs = []
+    for done in (False, True):  # a stage whose stage.json holds the older fingerprint
+        d = tmp_path / f"legacy{done}" / "pretrain"
+        d.mkdir(parents=True)
+        (d / "stage.json").write_text(json.dumps({"fingerprint": legacy, "data": data}))
+        if done:
+            (d / "done.json").write_text(json.dumps({"fingerprint": legacy}))
+        assert F_.stage_dir(d.parent, "pretrain", fp, False, logs.append, data, legacy) == (d, done)
+        # an unfinished one resumes under the new fingerprint; a finished one is left as it is
+        assert json.loads((d / "stage.json").read_text())["fingerprint"] == (legacy if done else fp)
+    other = {**data, "n": 11}
+    other_fp, other_legacy = F_.pretrain_fingerprints(pre, other)
+    with pytest.raises(F_.ResultsFolderError, match="made on other data"):
+        F_.stage_dir(d.parent, "pretrain", other_fp, False, logs.append, other, other_legacy)
 
 
 def test_eval_site_choices(monkeypatch):

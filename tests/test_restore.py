@@ -14,6 +14,7 @@ from upq_jax.checkpoint import read_jsonl
 from upq_jax.data.policies import file_sha256
 from upq_jax.pipeline import Stages
 from upq_jax.pipeline.datasets import data_fingerprint
+from upq_jax.pipeline.folder import pretrain_fingerprints
 from upq_jax.pipeline.publish import packed_metrics, publish
 from upq_jax.pipeline.restore import RestoreError, restore_pretraining
 
@@ -51,7 +52,7 @@ def test_restores_the_records_and_the_ensemble_under_this_runs_fingerprint(tmp_p
     st = _stages(tmp_path / "run")
     logged = []
     d = restore_pretraining(st, INFO, pub, tmp_path / "ens", log=logged.append)
-    fp = C.fingerprint(st.pretrain, data_fingerprint(INFO))  # what stage_pretrain computes here
+    fp = pretrain_fingerprints(st.pretrain, data_fingerprint(INFO))[0]  # what stage_pretrain computes here
     assert json.loads((d / "done.json").read_text()) == {"fingerprint": fp,
                                                          "final_eval": {"return_agents": [10.0, 12.0]}}
     assert json.loads((d / "stage.json").read_text()) == {"fingerprint": fp, "data": data_fingerprint(INFO)}

@@ -13,6 +13,7 @@ import jax
 
 from upq_jax import config as C
 from upq_jax.checkpoint import Checkpointer, write_json
+from upq_jax.data.policies import file_sha256
 from upq_jax.pipeline.settings import Stages
 from upq_jax.version import __version__, source_commit
 
@@ -70,20 +71,49 @@ def _describe_data(data: dict) -> str:
             + (f"{mean:.6g}" if isinstance(mean, float) else str(mean)))
 
 
+SAME_DATA = ("source", "n", "return_mean")
+"""the data fingerprint's fields that identify a dataset wherever it lies"""
+
+
+def data_identity(data: dict) -> dict:
+    """A data fingerprint (`pipeline.datasets.data_fingerprint`) without its path: the same
+    dataset in another folder or on another machine (a generated dataset is the same rows on
+    every machine, docs/datasets.md) is the same data."""
+    return {k: data.get(k) for k in SAME_DATA}
+
+
+def pretrain_fingerprints(cfg: C.PretrainConfig, data: dict) -> tuple[str, str]:
+    """(the pretraining stage's fingerprint: its config and the data's identity; the older one,
+    which hashed the data's path too)."""
+    return C.fingerprint(cfg, data_identity(data)), C.fingerprint(cfg, data)
+
+
+def finetune_fingerprints(cfg: C.FinetuneConfig, data: dict, ensemble: Path) -> tuple[str, str]:
+    """(the fine-tuning stage's fingerprint: its config, the data's identity and the sha256 of the
+    ensemble it starts from; the older one, with the data's path, the ensemble's path and its
+    size and modification time)."""
+    return (C.fingerprint(cfg, data_identity(data), file_sha256(ensemble)),
+            C.fingerprint(cfg, data, str(ensemble), file_stamp(ensemble)))
+
+
 def stage_dir(out: Path, name: str, fp: str, force: bool, log: Log,
-              data: dict | None = None) -> tuple[Path, bool]:
+              data: dict | None = None, legacy: str | None = None) -> tuple[Path, bool]:
     """(folder, done) for a stage. A folder made with another fingerprint (its config or
     anything upstream) stops with a one-line error, which names the data where the stage's
-    `data` (its data fingerprint, kept in stage.json) is what changed; `force` clears it instead."""
+    `data` (its data fingerprint, kept in stage.json) is what changed; `force` clears it instead.
+    A folder whose fingerprint is `legacy` (the same stage, fingerprinted the older way) counts
+    as this one; an unfinished one resumes under `fp`."""
     d = out / name
     done, stage = d / "done.json", d / "stage.json"
     if d.exists():
         rec = json.loads(stage.read_text()) if stage.exists() else {}
         old = rec.get("fingerprint")
+        if old is not None and old == legacy and not force:
+            old = fp
         if force or (old is not None and old != fp):
             if not force:
                 before = rec.get("data")
-                if data is not None and before is not None and before != data:
+                if data is not None and before is not None and data_identity(before) != data_identity(data):
                     raise ResultsFolderError(
                         f"{d} was made on other data ({_describe_data(before)}; now {_describe_data(data)}); "
                         "a generated dataset can differ between machines (docs/datasets.md): "

@@ -33,12 +33,9 @@ from upq_jax.data import DatasetInfo
 from upq_jax.data.policies import file_sha256
 from upq_jax.pipeline.datasets import data_fingerprint
 from upq_jax.pipeline.ensembles import ensemble_dir
-from upq_jax.pipeline.folder import Log
+from upq_jax.pipeline.folder import SAME_DATA, Log, pretrain_fingerprints
 from upq_jax.pipeline.publish import ENSEMBLE_RECORD
 from upq_jax.pipeline.settings import Stages
-
-SAME_DATA = ("source", "n", "return_mean")
-"""the data fingerprint's fields that identify a dataset wherever it lies"""
 
 
 class RestoreError(ValueError):
@@ -108,7 +105,7 @@ def restore_pretraining(st: Stages, info: DatasetInfo, published: str | Path, en
                            "remove it or choose another --out")
     done, ensemble, sha = check_published(published, st, info, Path(ensembles or ensemble_dir()))
     data = data_fingerprint(info)
-    fp = C.fingerprint(st.pretrain, data)
+    fp = pretrain_fingerprints(st.pretrain, data)[0]
     new = d.with_name(d.name + ".restoring")
     shutil.rmtree(new, ignore_errors=True)
     write_json(new / "stage.json", {"fingerprint": fp, "data": data})

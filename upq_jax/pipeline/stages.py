@@ -29,7 +29,15 @@ from upq_jax.data import Dataset, DatasetInfo
 from upq_jax.envs import make_env, normalized_score, parse_task
 from upq_jax.networks import AgentSpec
 from upq_jax.pipeline.datasets import check_data, data_fingerprint, stage_data
-from upq_jax.pipeline.folder import Log, file_stamp, prepare_out, record_config, record_device, stage_dir
+from upq_jax.pipeline.folder import (
+    Log,
+    finetune_fingerprints,
+    prepare_out,
+    pretrain_fingerprints,
+    record_config,
+    record_device,
+    stage_dir,
+)
 from upq_jax.pipeline.placement import eval_site, host_worker
 from upq_jax.pipeline.report import report
 from upq_jax.pipeline.restore import restore_pretraining
@@ -44,8 +52,8 @@ from upq_jax.training.sharding import default_mesh
 def stage_pretrain(st: Stages, dataset: Dataset, info: DatasetInfo, log: Log = print) -> Path:
     cfg = st.pretrain
     data = data_fingerprint(info)
-    fp = C.fingerprint(cfg, data)
-    d, done = stage_dir(st.out, "pretrain", fp, st.force, log, data)
+    fp, legacy = pretrain_fingerprints(cfg, data)
+    d, done = stage_dir(st.out, "pretrain", fp, st.force, log, data, legacy)
     ens_path = d / "ensemble.msgpack"
     if done:
         return ens_path
@@ -123,8 +131,8 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
                    log: Log = print) -> Path:
     cfg = st.finetune
     data = data_fingerprint(info)
-    fp = C.fingerprint(cfg, data, str(ensemble_path), file_stamp(ensemble_path))
-    d, done = stage_dir(st.out, "finetune", fp, st.force, log, data)
+    fp, legacy = finetune_fingerprints(cfg, data, ensemble_path)
+    d, done = stage_dir(st.out, "finetune", fp, st.force, log, data, legacy)
     if done:
         return d
     spec, params, _ = pretrain.load_ensemble(ensemble_path)
