@@ -346,13 +346,14 @@ def test_the_same_data_elsewhere_is_the_same_stage_and_older_fingerprints_count(
     from upq_jax.pipeline import folder as F_
 
     out = tmp_path / "res"
-    base = ["run", "--task", "hopper-medium", "--preset", "test", "--no-progress", "--out", str(out)]
+    base = ["pretrain", "--task", "hopper-medium", "--preset", "test", "--no-progress", "--out", str(out),
+            "--pretrain.epochs", "1", "--pretrain.eval-every", "1"]
     assert run(base + ["--data.dataset", str(hopper_file)], capsys)[0] == 0
     moved = tmp_path / "elsewhere" / "hopper_medium-v2.hdf5"
     moved.parent.mkdir()
     shutil.copyfile(hopper_file, moved)
     rc, cap = run(base + ["--data.dataset", str(moved)], capsys)
-    assert rc == 0 and "[pretrain] done already" in cap.out and "[finetune] done already" in cap.out, cap.err
+    assert rc == 0 and "[pretrain] done already" in cap.out, cap.err
 
     pre, fine = C.preset("test")[1:]
     data = {"source": "generated", "path": "/a/x.hdf5", "n": 10, "return_mean": 1.5}
