@@ -127,14 +127,11 @@ def run(loop: EpochLoop, state, resume: bool = False):
             rows[at].update(_plain(prior))
 
     def settle(block):
-        """Merge the running evaluations that are done (all of them if `block`)."""
-        merged = False
+        """Merge the running evaluations that are done (all of them if `block`); the next
+        `write` writes them."""
         for epoch in sorted(pending):
             if block or pending[epoch].done():
                 merge(epoch, pending.pop(epoch).result())
-                merged = True
-        if merged:
-            write()
 
     if loop.eval_initial and start == 0 and loop.eval_fn is not None and not loop.deferred_eval:
         rows.append({"epoch": 0, **_plain(loop.eval_fn(state, 0)), "wall_s": 0.0})
@@ -185,6 +182,7 @@ def run(loop: EpochLoop, state, resume: bool = False):
     except KeyboardInterrupt:
         done, state = finished
         settle(block=True)  # the rows up to the checkpoint below get their evaluations
+        write()
         if ckpt is not None and done > 0:
             if ckpt.latest_step() != done:  # not saved yet (periodically, or before a resume)
                 ckpt.save(done, state, {"epoch": done})
