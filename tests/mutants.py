@@ -210,6 +210,9 @@ MUTANTS = [
       "return C.fingerprint(cfg, data_identity(data)), C.fingerprint(cfg, data)",
       "return C.fingerprint(cfg, data), C.fingerprint(cfg, data)",
       ("test_pipeline.py::test_the_same_data_elsewhere_is_the_same_stage_and_older_fingerprints_count",)),
+    M("cache-keeps-unlocked-entries", "drop", "compile_cache.py",
+      "        drop_unlocked_entries(target)", "        pass",
+      ("test_compile_cache.py::test_entries_written_without_the_limit_are_removed_so_new_ones_can_be_written",)),
     # ---- pipeline/restore.py (a published pretraining taken up again)
     M("restore-on-other-data", "drop", "pipeline/restore.py",
       "    if any(before.get(k) != here[k] for k in SAME_DATA):", "    if False:",

@@ -43,3 +43,17 @@ def test_the_cache_is_limited_so_that_jax_locks_its_folder(tmp_path):
 def test_upq_jax_no_cache_turns_it_off(tmp_path):
     out = _run(tmp_path / "cache", UPQ_JAX_NO_CACHE="1")
     assert out["where"] == "None" and not (tmp_path / "cache").exists()
+
+
+def test_entries_written_without_the_limit_are_removed_so_new_ones_can_be_written(tmp_path):
+    """An entry with no "-atime" beside it (written unlocked, by a run without the limit) would make
+    JAX's eviction scan fail before every write; enabling the cache removes it and keeps the others."""
+    folder = tmp_path / "cache"
+    folder.mkdir()
+    (folder / "jit_old-abc-cache").write_bytes(b"half-written")
+    (folder / "jit_kept-def-cache").write_bytes(b"whole")
+    (folder / "jit_kept-def-atime").write_bytes((1).to_bytes(8, "little"))
+    out = _run(folder)
+    assert "jit_old-abc-cache" not in out["files"] and "jit_kept-def-cache" in out["files"]
+    new = [f for f in out["files"] if f.endswith("-cache") and not f.startswith(("jit_old", "jit_kept"))]
+    assert new and all(f.removesuffix("-cache") + "-atime" in out["files"] for f in new)  # written, with atime

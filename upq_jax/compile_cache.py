@@ -8,7 +8,8 @@ an entry in place and, without a size limit, reads and writes it unlocked, so a 
 read another's half-written entry and abort; a size limit (`MAX_BYTES`, least recently used
 entries evicted beyond it) makes JAX hold a file lock on the folder around each read and write.
 A folder configured before (``JAX_COMPILATION_CACHE_DIR``) is left as it is: give it a limit with
-``JAX_COMPILATION_CACHE_MAX_SIZE`` too (the test suite does so for its subprocesses).
+``JAX_COMPILATION_CACHE_MAX_SIZE`` too (the test suite does so for its subprocesses). Entries a
+limitless run left in the folder are removed when the limit is set (`drop_unlocked_entries`).
 """
 
 from __future__ import annotations
@@ -51,7 +52,28 @@ def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path | No
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     _limit()
+    if jax.config.jax_compilation_cache_max_size != -1:
+        drop_unlocked_entries(target)
     return target
+
+
+def drop_unlocked_entries(folder: Path) -> int:
+    """Remove the entries of `folder` that were written without a size limit (they have no
+    "-atime" file beside them: written unlocked, possibly half-written). With a limit, JAX scans
+    every entry's atime before each write and fails on such an entry, so no new entry could be
+    written. Under JAX's own lock; returns how many were removed."""
+    import filelock
+
+    removed = 0
+    try:
+        with filelock.FileLock(folder / ".lockfile", timeout=10):
+            for entry in folder.glob("*-cache"):
+                if not entry.with_name(entry.name.removesuffix("-cache") + "-atime").exists():
+                    entry.unlink(missing_ok=True)
+                    removed += 1
+    except (OSError, filelock.Timeout):
+        pass  # a cache that cannot be tidied must never stop a run
+    return removed
 
 
 def _limit() -> None:
