@@ -179,7 +179,8 @@ def collect(results: Path, preset: str) -> tuple[list[dict], dict, dict]:
 
 def pretraining_note(task: str, agents: np.ndarray) -> str:
     """Figure 2's panel text for a task pretrained but not fine-tuned: its CQL cell and the paper's."""
-    spread = f" +- {agents.std(ddof=1):.0f}" if len(agents) > 1 else ""
+    std = sample_std(agents)
+    spread = "" if std is None else f" +- {std:.0f}"
     paper = paper_value(task, "CQL")
     return (f"CQL pretrained: {agents.mean():.0f}{spread} (n={len(agents)})"
             + (f"\n[paper {paper:.0f}]" if paper is not None else "") + "\nfine-tuning not run yet")
