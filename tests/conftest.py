@@ -11,12 +11,20 @@ os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false --xla_bac
 sys.path.insert(0, os.path.dirname(__file__))
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
+import suite_cache  # noqa: E402
 import upq_jax  # noqa: E402  (after the environment above: JAX reads it at import)
 
-# the persistent compilation cache (UPQ_JAX_CACHE_DIR, else ~/.cache/upq_jax/jax), shared by the xdist workers
-_cache = upq_jax.enable_compilation_cache()
-if _cache is not None:  # the same cache for the Python subprocesses tests start (JAX reads these at import)
-    os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", str(_cache))
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
-    os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
-    os.environ.setdefault("JAX_COMPILATION_CACHE_MAX_SIZE", str(upq_jax.compile_cache.MAX_BYTES))  # locked
+# JAX's persistent compilation cache (suite_cache): none in the pytest processes; a fresh folder of
+# this invocation for the Python subprocesses tests start (JAX reads these variables at import)
+import jax  # noqa: E402
+
+if (_here := suite_cache.in_process_dir()) is not None:
+    upq_jax.enable_compilation_cache(_here)
+elif os.environ.get("UPQ_JAX_NO_CACHE") != "1":  # off here; the folder is named so enable_compilation_cache() keeps it
+    jax.config.update("jax_enable_compilation_cache", False)
+    jax.config.update("jax_compilation_cache_dir", str(suite_cache.subprocess_dir()))
+if os.environ.get("UPQ_JAX_NO_CACHE") != "1":
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = str(suite_cache.subprocess_dir())
+    os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
+    os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
+    os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"] = str(upq_jax.compile_cache.MAX_BYTES)  # locked

@@ -12,7 +12,7 @@ removes it makes this script fail instead of silently testing nothing), and pyte
 that folder with it first on PYTHONPATH: first the mutation's killer tests with ``-x``, then, if
 they pass, the whole fast tier. The mutation is killed when pytest fails. At the end the tests
 that killed run once on an unmodified copy and must pass (a test that fails anyway kills
-nothing). Every run shares the persistent compilation cache (``UPQ_JAX_CACHE_DIR``). Exit
+nothing). The runs share one fresh persistent compilation cache, in process too (``tests/suite_cache.py``). Exit
 status 0 only when every mutation is killed by a test that passes without it.
 """
 
@@ -29,6 +29,8 @@ import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+
+import suite_cache
 
 ROOT = Path(__file__).resolve().parents[1]
 TESTS = ROOT / "tests"
@@ -325,6 +327,8 @@ def main(argv=None) -> int:
         if not imports_the_copy(Path(tmp)):
             print("a pytest run would not import the package copy (check PYTHONPATH and the install)", file=sys.stderr)
             return 2
+    suite_cache.invocation_dir()  # one fresh cache for every run below, removed at exit
+    os.environ[suite_cache.IN_PROCESS_ENV] = "1"  # in process too: short runs (a crash would count as a kill)
     t0 = time.perf_counter()
     results = []
     with ThreadPoolExecutor(max(1, args.jobs)) as pool:

@@ -1,11 +1,17 @@
 """`upq_jax.compile_cache`: the persistent cache goes where it is asked, with a size limit, so that
 JAX locks the folder around each entry (processes sharing it never read a half-written entry);
-UPQ_JAX_NO_CACHE=1 turns it off. In fresh processes: the suite's own cache is configured already."""
+UPQ_JAX_NO_CACHE=1 turns it off. In fresh processes: the suite's own cache is configured already.
+And the suite's own use of it (tests/suite_cache.py)."""
 
 import json
 import os
 import subprocess
 import sys
+
+import jax
+import suite_cache
+
+from upq_jax.compile_cache import default_cache_dir
 
 CODE = """
 import json, os, sys
@@ -57,3 +63,16 @@ def test_entries_written_without_the_limit_are_removed_so_new_ones_can_be_writte
     assert "jit_old-abc-cache" not in out["files"] and "jit_kept-def-cache" in out["files"]
     new = [f for f in out["files"] if f.endswith("-cache") and not f.startswith(("jit_old", "jit_kept"))]
     assert new and all(f.removesuffix("-cache") + "-atime" in out["files"] for f in new)  # written, with atime
+
+
+def test_the_suite_compiles_without_the_cache_and_its_subprocesses_share_a_fresh_one():
+    """pytest processes load no cached executable; subprocesses get this invocation's folder, never
+    the user's cache or one an earlier invocation left."""
+    folder = suite_cache.invocation_dir()
+    assert default_cache_dir() not in (folder, *folder.parents)
+    if os.environ.get(suite_cache.IN_PROCESS_ENV) != "1":
+        assert jax.config.jax_enable_compilation_cache is False
+    assert os.environ["JAX_COMPILATION_CACHE_DIR"] == str(suite_cache.subprocess_dir()) == str(folder / "subprocesses")
+    out = subprocess.run([sys.executable, "-c", "import jax; print(jax.config.jax_compilation_cache_dir, "
+                          "jax.config.jax_enable_compilation_cache)"], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == [str(folder / "subprocesses"), "True"]
