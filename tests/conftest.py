@@ -11,16 +11,16 @@ os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false --xla_bac
 sys.path.insert(0, os.path.dirname(__file__))
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
+import jax  # noqa: E402  (after the environment above: JAX reads it at import)
 import suite_cache  # noqa: E402
-import upq_jax  # noqa: E402  (after the environment above: JAX reads it at import)
+
+import upq_jax  # noqa: E402
 
 # JAX's persistent compilation cache (suite_cache): none in the pytest processes; a fresh folder of
 # this invocation for the Python subprocesses tests start (JAX reads these variables at import)
-import jax  # noqa: E402
-
 if (_here := suite_cache.in_process_dir()) is not None:
     upq_jax.enable_compilation_cache(_here)
-elif os.environ.get("UPQ_JAX_NO_CACHE") != "1":  # off here; the folder is named so enable_compilation_cache() keeps it
+else:  # off here; the folder is named so that an in-process enable_compilation_cache() keeps it
     jax.config.update("jax_enable_compilation_cache", False)
     jax.config.update("jax_compilation_cache_dir", str(suite_cache.subprocess_dir()))
 if os.environ.get("UPQ_JAX_NO_CACHE") != "1":
