@@ -316,6 +316,7 @@ def test_results_folder_guards(tmp_path, hopper_file, capsys):
     assert rc == 2 and "not writable" in cap.err and len(cap.err.strip().splitlines()) == 1
 
 
+@pytest.mark.slow  # four CLI runs (~25 s)
 def test_a_stage_made_otherwise_is_never_overwritten_without_force(tmp_path, hopper_file, capsys):
     out = tmp_path / "res"
     base = ["pretrain", "--task", "hopper-medium", "--preset", "test", "--no-progress", "--out", str(out)]

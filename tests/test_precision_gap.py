@@ -5,6 +5,7 @@ critic loss's gradient repeats exactly at float32, and float16's rounding keeps 
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from scripts import load_script
 
 from upq_jax.agents import cql
@@ -12,6 +13,7 @@ from upq_jax.agents import cql
 pg = load_script("experiments/benchmarks/precision_gap.py", "precision_gap")
 
 
+@pytest.mark.slow  # a benchmark script's check, ~25 s of compiling
 def test_the_gap_at_one_precision_is_the_cql_losss_and_bfloat16_only_rounds_it():
     cfg = cql.CQLConfig(pg.AgentSpec(5, 2, (32, 32)))
     state = cql.init(jax.random.key(0), cfg)

@@ -14,6 +14,8 @@ from upq_jax.replay import density
 from upq_jax.training import finetune as F
 from upq_jax.types import Transition
 
+pytestmark = pytest.mark.slow  # three recorded epochs compiled cold (~20 s); no mutation needs them
+
 
 def empty(obs_dim, action_dim):
     z = lambda *s: jnp.zeros(s, jnp.float32)  # noqa: E731

@@ -1,8 +1,12 @@
 """The epoch loop: resume gives the same result as an uninterrupted run; NaN stops with a clear message."""
 
+import dataclasses
 import json
 import os
 import signal
+import subprocess
+import sys
+import threading
 import time
 
 import jax
@@ -15,7 +19,7 @@ from upq_jax.checkpoint import Checkpointer, MetricsFile, load_params, read_json
 from upq_jax.training import runner
 
 
-def _toy_loop(tmp_path, n_epochs, poison_at=None, interrupt_at=None, ckpt_every=1):
+def _toy_loop(tmp_path, n_epochs, poison_at=None, interrupt_at=None, ckpt_every=1, background=False):
     def epoch_fn(state, e):
         if e == interrupt_at:
             raise KeyboardInterrupt
@@ -26,20 +30,21 @@ def _toy_loop(tmp_path, n_epochs, poison_at=None, interrupt_at=None, ckpt_every=
 
     return runner.EpochLoop(name="toy", n_epochs=n_epochs, steps_per_epoch=10, epoch_fn=epoch_fn,
                             eval_fn=lambda s, e: {"eval": float(s["w"].sum())}, eval_every=2,
-                            checkpointer=Checkpointer(tmp_path / "ckpt"), ckpt_every=ckpt_every,
-                            metrics_path=tmp_path / "m.jsonl", progress=False)
+                            checkpointer=Checkpointer(tmp_path / "ckpt", background=background),
+                            ckpt_every=ckpt_every, metrics_path=tmp_path / "m.jsonl", progress=False)
 
 
 def _init():
     return {"w": jnp.zeros(3), "key": jax.random.key(5)}
 
 
-def test_resume_matches_uninterrupted(tmp_path, monkeypatch):
+@pytest.mark.parametrize("background", [False, True], ids=["sync", "background"])
+def test_resume_matches_uninterrupted(tmp_path, monkeypatch, background):
     clock = iter(range(10**6))  # a clock that advances 1 s per reading
     monkeypatch.setattr(runner.time, "perf_counter", lambda: float(next(clock)))
     full, rows_full = runner.run(_toy_loop(tmp_path / "a", 4), _init())
-    runner.run(_toy_loop(tmp_path / "b", 2), _init())
-    resumed, rows = runner.run(_toy_loop(tmp_path / "b", 4), _init(), resume=True)
+    runner.run(_toy_loop(tmp_path / "b", 2, background=background), _init())
+    resumed, rows = runner.run(_toy_loop(tmp_path / "b", 4, background=background), _init(), resume=True)
     np.testing.assert_array_equal(full["w"], resumed["w"])
     np.testing.assert_array_equal(jax.random.key_data(full["key"]), jax.random.key_data(resumed["key"]))
     written = read_jsonl(tmp_path / "b" / "m.jsonl")
@@ -70,7 +75,9 @@ def python_sigint():
     signal.signal(signal.SIGINT, previous)
 
 
-def test_ctrl_c_during_a_checkpoint_write_stops_at_that_whole_checkpoint(tmp_path, monkeypatch, python_sigint):
+@pytest.mark.parametrize("background", [False, True], ids=["sync", "background"])
+def test_ctrl_c_during_a_checkpoint_write_stops_at_that_whole_checkpoint(tmp_path, monkeypatch, python_sigint,
+                                                                         background):
     """A real SIGINT delivered while epoch 2's checkpoint is being written: the write completes,
     the run stops with the one-line message naming it, and resuming matches an uninterrupted run."""
     full, _ = runner.run(_toy_loop(tmp_path / "a", 5), _init())
@@ -84,12 +91,82 @@ def test_ctrl_c_during_a_checkpoint_write_stops_at_that_whole_checkpoint(tmp_pat
 
     monkeypatch.setattr(ocp.CheckpointManager, "save", save_interrupted_at_2)
     with pytest.raises(runner.Interrupted, match=r"interrupted after 2 of 5 epochs; last checkpoint: .*ckpt/2;"):
-        runner.run(_toy_loop(tmp_path / "b", 5), _init())
+        runner.run(_toy_loop(tmp_path / "b", 5, background=background), _init())
     monkeypatch.setattr(ocp.CheckpointManager, "save", real_save)
     assert steps == [1, 2], f"the interrupted write must complete once, not be redone: {steps}"
     assert sorted(p.name for p in (tmp_path / "b" / "ckpt").iterdir()) == ["1", "2"]
     resumed, _ = runner.run(_toy_loop(tmp_path / "b", 5), _init(), resume=True)
     np.testing.assert_array_equal(full["w"], resumed["w"])
+
+
+class _SlowBackgroundCheckpointer:
+    """The runner's side of a background checkpointer: `save` returns at once and the step
+    appears on disk 0.3 s later, unless `wait` is called first (then at once); like orbax's,
+    `latest_step` counts a step being written."""
+
+    def __init__(self, folder):
+        self.folder, self.thread, self.latest = folder, None, None
+        folder.mkdir(parents=True, exist_ok=True)
+
+    def on_disk(self):
+        return sorted(int(p.name) for p in self.folder.iterdir())
+
+    def latest_step(self):
+        return self.latest
+
+    def path(self, step):
+        return self.folder / str(step)
+
+    def save(self, step, state, extra=None):
+        self.wait()
+        self.latest = step
+        self.hurry = threading.Event()
+        self.thread = threading.Thread(target=lambda: (self.hurry.wait(0.3), self.path(step).mkdir()))
+        self.thread.start()
+        return self.path(step)
+
+    def wait(self):
+        if self.thread is not None:
+            self.hurry.set()
+            self.thread.join()
+            self.thread = None
+
+
+@pytest.mark.parametrize("how", ["end", "ctrl-c", "nan"])
+def test_a_background_checkpoint_is_on_disk_before_the_run_returns_or_raises(tmp_path, how):
+    loop = _toy_loop(tmp_path, 3, ckpt_every=1, interrupt_at=2 if how == "ctrl-c" else None,
+                     poison_at=2 if how == "nan" else None)
+    loop = dataclasses.replace(loop, checkpointer=_SlowBackgroundCheckpointer(tmp_path / "slow"))
+    try:
+        runner.run(loop, _init())
+    except (runner.Interrupted, runner.TrainingDiverged):
+        assert how != "end"
+    assert loop.checkpointer.on_disk() == ([1, 2, 3] if how == "end" else [1, 2])  # the last one whole
+
+
+KILLED_MID_WRITE = """
+import os, signal, sys
+import jax.numpy as jnp
+from upq_jax.checkpoint import Checkpointer
+c = Checkpointer(sys.argv[1], background=True)
+c.save(1, {"w": jnp.full((1000,), 1.0)})
+c.wait()
+c.save(2, {"w": jnp.full((1000,), 2.0), "big": jnp.ones((50_000_000,))})  # 200 MB, still being written
+os.kill(os.getpid(), signal.SIGKILL)
+"""
+
+
+def test_a_process_killed_during_a_background_write_resumes_from_the_checkpoint_before(tmp_path):
+    folder = tmp_path / "ckpt"
+    proc = subprocess.run([sys.executable, "-c", KILLED_MID_WRITE, str(folder)], capture_output=True)
+    assert proc.returncode == -signal.SIGKILL
+    like = {"w": jnp.zeros(1000), "big": jnp.zeros(50_000_000)}
+    ckpt = Checkpointer(folder, background=True)
+    assert ckpt.latest_step() == 1  # the half-written step is orbax's temporary folder, not a checkpoint
+    ckpt.save(2, {"w": jnp.full(1000, 3.0), "big": jnp.zeros(50_000_000)})  # the resumed run writes it again
+    ckpt.wait()
+    assert Checkpointer(folder).latest_step() == 2
+    np.testing.assert_array_equal(Checkpointer(folder).restore(2, like)[0]["w"], np.full(1000, 3.0))
 
 
 def test_nan_stops_with_step_and_checkpoint(tmp_path):

@@ -3,7 +3,10 @@
 orbax writes each step into a temporary folder and renames it when complete, so a crash
 never leaves a checkpoint that restores as valid. A Ctrl-C (SIGINT) that arrives while a
 checkpoint is being written is held until the write is complete, then raised, so an
-interrupted run stops at a whole checkpoint rather than redoing it. Small files go through a
+interrupted run stops at a whole checkpoint rather than redoing it. A `Checkpointer` made
+with ``background=True`` returns from `save` once orbax holds the state and writes the files in
+a thread while training goes on; `wait` blocks until they are on disk (the runner calls it
+before it returns, raises or stops). Small files go through a
 temporary file and a rename (an interrupted write leaves the old file). Typed PRNG keys are
 stored as their raw uint32 data and re-wrapped on restore.
 """
@@ -59,14 +62,16 @@ def sigint_held():
 
 
 class Checkpointer:
-    """Keeps the latest `max_to_keep` checkpoints of a pytree plus a JSON dict per step."""
+    """Keeps the latest `max_to_keep` checkpoints of a pytree plus a JSON dict per step; with
+    `background`, each is written in a thread (`wait` for it)."""
 
-    def __init__(self, directory: str | os.PathLike, max_to_keep: int = 2):
+    def __init__(self, directory: str | os.PathLike, max_to_keep: int = 2, background: bool = False):
         self.directory = Path(directory).absolute()
+        self.background = background
         self._manager = ocp.CheckpointManager(
             self.directory,
             options=ocp.CheckpointManagerOptions(
-                max_to_keep=max_to_keep, create=True, enable_async_checkpointing=False
+                max_to_keep=max_to_keep, create=True, enable_async_checkpointing=background
             ),
         )
 
@@ -77,7 +82,8 @@ class Checkpointer:
         return self.directory / str(step)
 
     def save(self, step: int, state, extra: dict[str, Any] | None = None) -> Path:
-        """Write step `step` whole (a Ctrl-C meanwhile is raised once it is on disk)."""
+        """Write step `step` whole (a Ctrl-C meanwhile is raised once it is on disk); in the
+        background, return once the write has started (after any earlier one has finished)."""
         with sigint_held():
             self._manager.save(
                 step,
@@ -87,8 +93,14 @@ class Checkpointer:
                 ),
                 force=True,
             )
-            self._manager.wait_until_finished()
+            if not self.background:
+                self._manager.wait_until_finished()
         return self.path(step)
+
+    def wait(self) -> None:
+        """Block until the last save is on disk (a Ctrl-C meanwhile is raised afterwards)."""
+        with sigint_held():
+            self._manager.wait_until_finished()
 
     def restore(self, step: int, like) -> tuple[Any, dict[str, Any]]:
         """Restore step `step` into the structure (and dtypes/shapes) of `like`."""
@@ -102,6 +114,7 @@ class Checkpointer:
         return _from_raw(out["state"], like), dict(out["extra"] or {})
 
     def close(self) -> None:
+        self.wait()
         self._manager.close()
 
 

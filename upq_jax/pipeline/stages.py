@@ -102,7 +102,7 @@ def stage_pretrain(st: Stages, dataset: Dataset, info: DatasetInfo, log: Log = p
             m["prior_eval"] = prior
         return states, m
 
-    ckpt = Checkpointer(d / "ckpt")
+    ckpt = Checkpointer(d / "ckpt", background=True)
     record_device(d, ckpt)
     tracker = tracking.open_tracker(st.log, st.out, "pretrain", st.task, st.preset, tracking.agent_runs(cfg.n_agents),
                                     C.to_dict(cfg), st.wandb)
@@ -231,7 +231,7 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
         states = stagger.runs(states) if staggered else states
         return eval_row(eval_fn(states.agent.actor, eval_keys(e)), states.env_steps)
 
-    ckpt = Checkpointer(d / "ckpt")
+    ckpt = Checkpointer(d / "ckpt", background=True)
     record_device(d, ckpt)
     tracker = tracking.open_tracker(st.log, st.out, "finetune", st.task, st.preset, tracking.sweep_runs(runs),
                                     {**C.to_dict(cfg), "ensemble": str(ensemble_path)}, st.wandb)

@@ -190,5 +190,7 @@ def run(loop: EpochLoop, state, resume: bool = False):
         raise Interrupted(f"{loop.name}: interrupted after {done} of {loop.n_epochs} epochs; last checkpoint: "
                           f"{last_ckpt}; run the same command again to resume") from None
     finally:
+        if ckpt is not None:
+            ckpt.wait()  # a checkpoint written in the background is whole before run() returns or raises
         bar.close()
     return state, rows
