@@ -20,7 +20,10 @@ pretraining again, so a row's two stages may run on different machines and days.
 finished run is published (`upq_jax.pipeline.publish`) into ``<results>/<T>``, replacing what
 was there: the folder without its checkpoints, the metrics gzipped, and the pretrained ensemble
 as ``<ensembles>/<T>.msgpack`` in float16, so that ``--ensemble T`` finds it. A failed task is
-reported, the others go on, and the script exits 2 after tabulating.
+reported, the others go on, and the script exits 2 after tabulating. ``--jobs N`` runs N tasks at
+once on the machine, each process with its share of the accelerator's memory and its output in
+``<work>/<task>.log``: a task's sweep leaves the GPU waiting on the host's physics, gaps another
+task's work can fill (two processes share a GPU by time-slicing: time it on the machine first).
 
 Tabulating reads only the results folders ``<results>/<task>`` (or ``<results>/<task>/<preset>``,
 the pipeline's default layout) and writes into --out (default experiments/results):
@@ -64,6 +67,7 @@ import os
 import subprocess
 import sys
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -340,38 +344,67 @@ def take_up(folder: Path, run_dir: Path, preset: str, extra: list[str], ensemble
     return options
 
 
+MEMORY_FRACTION = 0.9
+"""the accelerator memory the concurrent runs of --jobs N share: each takes MEMORY_FRACTION / N
+(``XLA_PYTHON_CLIENT_MEM_FRACTION``, unless it is set already)"""
+
+
 def run_missing(tasks: list[str], results: Path, work: Path, ensembles: Path | None, preset: str, seeds: int,
-                betas: tuple[float, ...], extra: list[str]) -> list[str]:
+                betas: tuple[float, ...], extra: list[str], jobs: int = 1) -> list[str]:
     """Run each task unfinished in `results` through the CLI in ``work/<task>``, one process each,
-    and publish each finished one into ``results/<task>`` (its ensemble into `ensembles`, unless
-    None); the tasks that failed."""
-    failed = []
-    for task in tasks:
-        folder, run_dir = task_folder(results, task, preset), work / task
-        if finished(folder, seeds, betas):
-            print(f"[table1] {task}: fine-tuned already in {folder}; skipped", file=sys.stderr)
-            continue
-        if not finished(run_dir, seeds, betas):
-            cmd = [sys.executable, "-m", "upq_jax", "run", "--task", task, "--preset", preset, "--finetune.seeds",
-                   str(seeds), "--finetune.betas", *map(str, betas), "--out", str(run_dir), *extra]
-            env, options = None, take_up(folder, run_dir, preset, extra, ensembles)
-            if options is not None:
-                cmd += options
-                env = {**os.environ, ENV_VAR: str(ensembles)}
-            print("[table1] " + " ".join(cmd[1:]), file=sys.stderr)
-            if subprocess.call(cmd, env=env) != 0:
-                print(f"[table1] {task}: the run failed; going on", file=sys.stderr)
-                failed.append(task)
-                continue
-        dest = results / task
-        print(f"[table1] {task}: publishing {run_dir} into {dest}" + (" (replacing it)" if dest.exists() else "")
-              + (f" and its ensemble into {ensembles}" if ensembles is not None else ""), file=sys.stderr)
-        try:
-            publish(run_dir, dest, ensembles, force=True)
-        except PublishError as e:
-            print(f"[table1] {task}: not published: {e}; going on", file=sys.stderr)
-            failed.append(task)
-    return failed
+    `jobs` at a time (on one machine; with more than one, each process's output goes to
+    ``work/<task>.log`` and takes its share of the accelerator's memory), and publish each
+    finished one into ``results/<task>`` (its ensemble into `ensembles`, unless None); the tasks
+    that failed, in the order of `tasks`."""
+    one = lambda task: _run_task(task, results, work, ensembles, preset, seeds, betas, extra, jobs)  # noqa: E731
+    if jobs == 1:
+        outcomes = [one(task) for task in tasks]
+    else:
+        with ThreadPoolExecutor(jobs) as pool:
+            outcomes = list(pool.map(one, tasks))
+    return [task for task, ok in zip(tasks, outcomes, strict=True) if not ok]
+
+
+def _run_task(task: str, results: Path, work: Path, ensembles: Path | None, preset: str, seeds: int,
+              betas: tuple[float, ...], extra: list[str], jobs: int) -> bool:
+    """`run_missing` for one task: whether it is finished and published (or was already)."""
+    folder, run_dir = task_folder(results, task, preset), work / task
+    if finished(folder, seeds, betas):
+        print(f"[table1] {task}: fine-tuned already in {folder}; skipped", file=sys.stderr)
+        return True
+    if not finished(run_dir, seeds, betas):
+        cmd = [sys.executable, "-m", "upq_jax", "run", "--task", task, "--preset", preset, "--finetune.seeds",
+               str(seeds), "--finetune.betas", *map(str, betas), "--out", str(run_dir), *extra]
+        env, options = None, take_up(folder, run_dir, preset, extra, ensembles)
+        if options is not None:
+            cmd += options
+            env = {**os.environ, ENV_VAR: str(ensembles)}
+        if jobs > 1:
+            env = {"XLA_PYTHON_CLIENT_MEM_FRACTION": f"{MEMORY_FRACTION / jobs:.2f}", **(env or os.environ)}
+        log = work / f"{task}.log" if jobs > 1 else None
+        print("[table1] " + " ".join(cmd[1:]) + (f" (output: {log})" if log else ""), file=sys.stderr)
+        if _call(cmd, env, log) != 0:
+            print(f"[table1] {task}: the run failed" + (f" (see {log})" if log else "") + "; going on",
+                  file=sys.stderr)
+            return False
+    dest = results / task
+    print(f"[table1] {task}: publishing {run_dir} into {dest}" + (" (replacing it)" if dest.exists() else "")
+          + (f" and its ensemble into {ensembles}" if ensembles is not None else ""), file=sys.stderr)
+    try:
+        publish(run_dir, dest, ensembles, force=True)
+    except PublishError as e:
+        print(f"[table1] {task}: not published: {e}; going on", file=sys.stderr)
+        return False
+    return True
+
+
+def _call(cmd: list[str], env: dict | None, log: Path | None) -> int:
+    """The command's exit status; its output to `log` (appended) when one is given."""
+    if log is None:
+        return subprocess.call(cmd, env=env)
+    log.parent.mkdir(parents=True, exist_ok=True)
+    with open(log, "a") as f:
+        return subprocess.call(cmd, env=env, stdout=f, stderr=subprocess.STDOUT)
 
 
 def write_outputs(results: Path, out: Path, preset: str, reps: int, seed: int) -> dict:
@@ -401,6 +434,9 @@ def main(argv=None) -> int:
                    help="where each finished task's float16 ensemble goes, by task name")
     p.add_argument("--out", type=Path, default=Path("experiments/results"))
     p.add_argument("--collect-only", action="store_true", help="tabulate existing results; run nothing")
+    p.add_argument("--jobs", type=int, default=1,
+                   help="tasks run at once on this machine (each its share of the accelerator's memory; "
+                        "output to <work>/<task>.log); default 1")
     p.add_argument("--reps", type=int, default=2000, help="bootstrap replications of the aggregate")
     p.add_argument("--bootstrap-seed", type=int, default=0)
     p.add_argument("extra", nargs=argparse.REMAINDER, help="more `run` options after --")
@@ -408,8 +444,10 @@ def main(argv=None) -> int:
     unknown = sorted(set(a.tasks) - set(TASKS))
     if unknown:
         p.error(f"unknown tasks {', '.join(unknown)}; valid: {', '.join(TASKS)}")
+    if a.jobs < 1:
+        p.error(f"--jobs must be at least 1, got {a.jobs}")
     failed = [] if a.collect_only else run_missing(a.tasks, a.results, a.work, a.ensembles, a.preset, a.seeds,
-                                                   tuple(a.betas), [x for x in a.extra if x != "--"])
+                                                   tuple(a.betas), [x for x in a.extra if x != "--"], a.jobs)
     res = write_outputs(a.results, a.out, a.preset, a.reps, a.bootstrap_seed)
     print(json.dumps({"wrote": res["wrote"], "aggregate_tasks": res["aggregate"]["n_tasks"], "failed": failed}))
     return 2 if failed else 0

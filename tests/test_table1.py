@@ -4,6 +4,7 @@ against numpy, the aggregate against a direct IQM, Figure 2's 12 panels, and wha
 import csv
 import json
 import shutil
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -250,6 +251,31 @@ def test_runs_only_what_is_unfinished_and_publishes_it(results, monkeypatch, tmp
     assert table1.run_missing(["hopper-medium"], root, work, tmp_path / "ens", "paper", 3, BETAS, []) == [
         "hopper-medium"]
     assert not (root / "hopper-medium").exists()
+
+
+def test_jobs_run_tasks_at_once_each_with_its_memory_share_and_log(results, monkeypatch, tmp_path):
+    root, work = tmp_path / "results", tmp_path / "work"
+    ret, agents = np.full((3, 4, N_EVALS), 1234.0), np.ones(4)
+    both_running = threading.Barrier(2, timeout=20)  # broken (the test fails) unless two runs overlap
+    calls = []
+
+    def call(cmd, env=None, stdout=None, stderr=None):
+        calls.append((cmd[cmd.index("--task") + 1], env["XLA_PYTHON_CLIENT_MEM_FRACTION"]))
+        both_running.wait()
+        stdout.write("the run's output\n")
+        fake_folder(Path(cmd[cmd.index("--out") + 1]), cmd[cmd.index("--task") + 1], ret, agents)
+        return 0 if "hopper" in cmd[cmd.index("--task") + 1] else 1
+
+    monkeypatch.setattr(table1.subprocess, "call", call)
+    monkeypatch.delenv("XLA_PYTHON_CLIENT_MEM_FRACTION", raising=False)
+    failed = table1.run_missing(["walker2d-medium", "hopper-medium"], root, work, None, "paper", 3, BETAS, [],
+                                jobs=2)
+    assert failed == ["walker2d-medium"] and sorted(calls) == [("hopper-medium", "0.45"), ("walker2d-medium", "0.45")]
+    assert (root / "hopper-medium" / "finetune" / "done.json").exists() and not (root / "walker2d-medium").exists()
+    assert (work / "hopper-medium.log").read_text() == "the run's output\n"
+    with pytest.raises(SystemExit) as e:
+        table1.main(["--jobs", "0", "--collect-only"])
+    assert e.value.code == 2
 
 
 def test_reads_the_pipelines_own_metrics_csv_as_its_jsonl(results, tmp_path):
