@@ -7,7 +7,7 @@ it when it ends; a suite never reads entries an earlier invocation left (nor the
 themselves compile without the persistent cache (it saved them little). Long-lived workers have
 died in XLA:CPU's native code, loading cached executables (``get_executable_and_time``) and, with
 no cache, compiling (``backend_compile_and_load``); such a test is rerun once in a new worker
-(``--reruns 1 --only-rerun (?!)`` in pyproject.toml: crashes only, never a failure). The Python
+(``--reruns 1`` in pyproject.toml, for crashes only, a subprocess's included). The Python
 subprocesses tests start (CLI runs, scripts) share the folder's ``subprocesses`` cache, which is
 where most of the repeated compilation is. ``tests/mutants.py`` sets ``UPQ_JAX_TEST_CACHE_IN_PROCESS=1``
 for its short pytest runs, which then share the folder's ``pytest`` cache.
