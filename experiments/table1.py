@@ -22,8 +22,11 @@ was there: the folder without its checkpoints, the metrics gzipped, and the pret
 as ``<ensembles>/<T>.msgpack`` in float16, so that ``--ensemble T`` finds it. A failed task is
 reported, the others go on, and the script exits 2 after tabulating. ``--jobs N`` runs N tasks at
 once on the machine, each process with its share of the accelerator's memory and its output in
-``<work>/<task>.log``: a task's sweep leaves the GPU waiting on the host's physics, gaps another
-task's work can fill (two processes share a GPU by time-slicing: time it on the machine first).
+``<work>/<task>.log``. Two processes share a GPU by time-slicing, and a fine-tuning sweep (a host
+callback every step) fares badly beside a pretraining: on an H100 machine walker2d-medium's sweep
+took 14.2 s per epoch beside halfcheetah-medium's CQL (4.0 s alone, on an H200 machine), whose
+epochs took about 0.48 s (0.34-0.375 s alone; `experiments/results/benchmarks/table1_jobs.json`):
+keep --jobs 1 unless a timing on the machine says otherwise.
 
 Tabulating reads only the results folders ``<results>/<task>`` (or ``<results>/<task>/<preset>``,
 the pipeline's default layout) and writes into --out (default experiments/results):
@@ -446,6 +449,10 @@ def main(argv=None) -> int:
         p.error(f"unknown tasks {', '.join(unknown)}; valid: {', '.join(TASKS)}")
     if a.jobs < 1:
         p.error(f"--jobs must be at least 1, got {a.jobs}")
+    try:  # before any task runs: tabulating needs it at the end
+        _rliable()
+    except ImportError as e:
+        p.error(f"the aggregate needs rliable: {e}")
     failed = [] if a.collect_only else run_missing(a.tasks, a.results, a.work, a.ensembles, a.preset, a.seeds,
                                                    tuple(a.betas), [x for x in a.extra if x != "--"], a.jobs)
     res = write_outputs(a.results, a.out, a.preset, a.reps, a.bootstrap_seed)
