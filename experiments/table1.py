@@ -25,8 +25,8 @@ once on the machine, each process with its share of the accelerator's memory and
 ``<work>/<task>.log``. Two processes share a GPU by time-slicing, and a fine-tuning sweep (a host
 callback every step) fares badly beside a pretraining: on an H100 machine walker2d-medium's sweep
 took 14.2 s per epoch beside halfcheetah-medium's CQL (4.0 s alone, on an H200 machine), whose
-epochs took about 0.48 s (0.34-0.375 s alone; `experiments/results/benchmarks/table1_jobs.json`):
-keep --jobs 1 unless a timing on the machine says otherwise.
+epochs took 0.50 s (0.34-0.375 s alone; `experiments/results/benchmarks/table1_jobs.json`): no
+gain over one task after the other, so keep --jobs 1 unless a timing on the machine says otherwise.
 
 Tabulating reads only the results folders ``<results>/<task>`` (or ``<results>/<task>/<preset>``,
 the pipeline's default layout) and writes into --out (default experiments/results):
