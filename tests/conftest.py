@@ -1,3 +1,4 @@
+import gc
 import os
 import sys
 import warnings
@@ -12,6 +13,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 warnings.filterwarnings("ignore", category=DeprecationWarning)
 
 import jax  # noqa: E402  (after the environment above: JAX reads it at import)
+import pytest  # noqa: E402
 import suite_cache  # noqa: E402
 
 import upq_jax  # noqa: E402
@@ -28,3 +30,52 @@ if os.environ.get("UPQ_JAX_NO_CACHE") != "1":
     os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0.5"
     os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"] = "0"
     os.environ["JAX_COMPILATION_CACHE_MAX_SIZE"] = str(upq_jax.compile_cache.MAX_BYTES)  # locked
+
+TESTS_DIR = os.path.dirname(os.path.abspath(__file__))
+
+
+def clear_cached_programs() -> None:
+    """Drop what holds compiled programs: JAX's caches and every functools cache in upq_jax's and
+    the tests' modules (the factories of jitted programs, the cached Envs); the next collection
+    frees the executables."""
+    for name, module in list(sys.modules.items()):
+        path = getattr(module, "__file__", None) or ""
+        if not (name == "upq_jax" or name.startswith("upq_jax.") or path.startswith(TESTS_DIR)):
+            continue
+        for obj in list(vars(module).values()):
+            if callable(getattr(obj, "cache_clear", None)) and hasattr(obj, "cache_info"):
+                obj.cache_clear()
+    jax.clear_caches()
+    gc.collect()
+
+
+def memory_maps() -> tuple[int, int] | None:
+    """(this process's memory maps, the kernel's limit vm.max_map_count), or None off Linux."""
+    try:
+        with open("/proc/self/maps", "rb") as f:
+            n = sum(1 for _ in f)
+        with open("/proc/sys/vm/max_map_count") as f:
+            return n, int(f.read())
+    except (OSError, ValueError):
+        return None
+
+
+def release_near_the_map_limit() -> bool:
+    """`clear_cached_programs()` once the process holds a third of the kernel's memory-map limit;
+    whether it did."""
+    maps = memory_maps()
+    if maps is None or maps[0] < maps[1] // 3:
+        return False
+    clear_cached_programs()
+    return True
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _free_programs_near_the_map_limit():
+    """Every XLA:CPU executable holds a few memory maps of its own, and a long-lived xdist worker
+    that keeps all it compiled reaches the kernel's limit (vm.max_map_count, 65530 by default),
+    where the next compile or executable load segfaults or aborts: so at a test module's end, a
+    worker past a third of the limit lets its compiled programs go (recompiling costs less than
+    clearing after every module: the fast tier took 269 s so against 228 s)."""
+    yield
+    release_near_the_map_limit()
