@@ -70,12 +70,13 @@ def release_near_the_map_limit() -> bool:
     return True
 
 
-@pytest.fixture(autouse=True, scope="module")
+@pytest.fixture(autouse=True)
 def _free_programs_near_the_map_limit():
     """Every XLA:CPU executable holds a few memory maps of its own, and a long-lived xdist worker
     that keeps all it compiled reaches the kernel's limit (vm.max_map_count, 65530 by default),
-    where the next compile or executable load segfaults or aborts: so at a test module's end, a
-    worker past a third of the limit lets its compiled programs go (recompiling costs less than
-    clearing after every module: the fast tier took 269 s so against 228 s)."""
+    where the next compile or executable load segfaults or aborts: so after a test, a worker past
+    a third of the limit lets its compiled programs go (after each test rather than each module:
+    one module added 11,000 maps; and only past the threshold: clearing after every module cost
+    the fast tier 269 s against 228 s)."""
     yield
     release_near_the_map_limit()
