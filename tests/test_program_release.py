@@ -1,4 +1,4 @@
-"""The suite's module-end release of compiled programs (conftest.clear_cached_programs): each
+"""The suite's release of compiled programs near the memory-map limit (conftest.py): each
 XLA:CPU executable holds memory maps of its own, which a long-lived worker must give back."""
 
 import functools
