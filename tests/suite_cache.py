@@ -4,10 +4,10 @@ A test invocation (one ``pytest``, or ``tests/mutants.py`` with all its pytest r
 empty folder, passes it to the processes it starts through ``UPQ_JAX_TEST_CACHE_DIR`` and removes
 it when it ends; a suite never reads entries an earlier invocation left (nor the user's
 ``~/.cache/upq_jax/jax``), so every run starts from the same state. The pytest processes
-themselves compile without the persistent cache (it saved them little). Long-lived workers have
-died in XLA:CPU's native code, loading cached executables (``get_executable_and_time``) and, with
-no cache, compiling (``backend_compile_and_load``); such a test is rerun once in a new worker
-(``--reruns 1`` in pyproject.toml, for crashes only, a subprocess's included). The Python
+themselves compile without the persistent cache (it saved them little). (Long-lived workers that
+died in XLA:CPU's native code, loading or compiling executables, had reached the kernel's
+memory-map limit: ``conftest.py`` now releases their compiled programs before that, and a test
+whose worker still dies is rerun once, ``--reruns 1`` in pyproject.toml.) The Python
 subprocesses tests start (CLI runs, scripts) share the folder's ``subprocesses`` cache, which is
 where most of the repeated compilation is. ``tests/mutants.py`` sets ``UPQ_JAX_TEST_CACHE_IN_PROCESS=1``
 for its short pytest runs, which then share the folder's ``pytest`` cache.

@@ -2,7 +2,6 @@
 XLA:CPU executable holds memory maps of its own, which a long-lived worker must give back."""
 
 import functools
-import os
 
 import conftest
 import jax
@@ -17,11 +16,10 @@ def _program(i: int):
 
 
 def _maps() -> int:
-    with open("/proc/self/maps") as f:
-        return sum(1 for _ in f)
+    return conftest.memory_maps()[0]
 
 
-@pytest.mark.skipif(not os.path.exists("/proc/self/maps"), reason="counts Linux's memory maps")
+@pytest.mark.skipif(conftest.memory_maps() is None, reason="counts Linux's memory maps")
 def test_clearing_frees_the_memory_maps_of_cached_programs():
     before = _maps()
     for i in range(100):
