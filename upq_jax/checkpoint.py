@@ -34,7 +34,8 @@ def _is_key(x) -> bool:
     return isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jax.dtypes.prng_key)
 
 
-def _to_raw(tree):
+def keys_as_data(tree):
+    """`tree` with its typed PRNG keys replaced by their raw key data (what a file can hold)."""
     return jax.tree.map(lambda x: jax.random.key_data(x) if _is_key(x) else x, tree)
 
 
@@ -88,7 +89,7 @@ class Checkpointer:
             self._manager.save(
                 step,
                 args=ocp.args.Composite(
-                    state=ocp.args.StandardSave(_to_raw(state)),
+                    state=ocp.args.StandardSave(keys_as_data(state)),
                     extra=ocp.args.JsonSave(extra or {}),
                 ),
                 force=True,
@@ -104,7 +105,7 @@ class Checkpointer:
 
     def restore(self, step: int, like) -> tuple[Any, dict[str, Any]]:
         """Restore step `step` into the structure (and dtypes/shapes) of `like`."""
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _to_raw(like))
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, keys_as_data(like))
         out = self._manager.restore(
             step,
             args=ocp.args.Composite(

@@ -20,12 +20,11 @@ import time
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from upq_jax.bench import record_header
 from upq_jax.bench.training import finetune_inputs
-from upq_jax.checkpoint import Checkpointer, write_json
+from upq_jax.checkpoint import Checkpointer, keys_as_data, write_json
 from upq_jax.training import finetune as F
 
 CAPACITY = 200_000
@@ -34,8 +33,7 @@ CAPACITY = 200_000
 
 def _arrays(tree) -> list[np.ndarray]:
     """The leaves on the host, typed PRNG keys as their raw data."""
-    raw = lambda x: jax.random.key_data(x) if jnp.issubdtype(x.dtype, jax.dtypes.prng_key) else x  # noqa: E731
-    return [np.asarray(x) for x in jax.tree.leaves(jax.tree.map(raw, jax.device_get(tree)))]
+    return [np.asarray(x) for x in jax.tree.leaves(jax.device_get(keys_as_data(tree)))]
 
 
 def _seconds(fn) -> float:
