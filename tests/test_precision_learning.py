@@ -48,10 +48,10 @@ def _run(precision, wall, returns, q_shift):
 
 def test_compare_reports_the_speedup_and_which_epochs_part():
     base = _run("default", 600.0, [100.0, 110.0, 105.0, 95.0], 0.0)
-    same = pl.compare(base, _run("bfloat16", 400.0, [101.0, 108.0, 104.0, 99.0], 0.1))
+    same = pl.compare(base, _run("bfloat16", 400.0, [101.0, 108.0, 104.0, 99.0], 0.1), "pretrain")
     assert same["speedup"] == pytest.approx(1.5) and same["final_return"]["within"]
     assert all(same[k]["epochs_compared"] == 3 and same[k]["within_fraction"] == 1.0 for k in pl.CURVES)
-    apart = pl.compare(base, _run("bfloat16", 400.0, [10.0, 12.0, 11.0, 9.0], 50.0))
+    apart = pl.compare(base, _run("bfloat16", 400.0, [10.0, 12.0, 11.0, 9.0], 50.0), "pretrain")
     assert not apart["final_return"]["within"]
     assert all(apart[k]["within_fraction"] == 0.0 and apart[k]["last"]["diff"] == 50.0 for k in pl.CURVES)
 

@@ -102,10 +102,11 @@ def within_spread(a, b, strata=None) -> dict:
             "within": bool(abs(diff) <= 2 * se)}
 
 
-def compare(base: dict, other: dict) -> dict:
-    """`other` against `base`: the final returns and each curve over the epochs both recorded
+def compare(base: dict, other: dict, stage: str) -> dict:
+    """`other` against `base`, two summaries of `stage` ("pretrain": `run_summary`'s, "finetune":
+    `finetune_summary`'s): the final returns and each curve over the epochs both recorded
     (fine-tuning runs stratified by their beta)."""
-    final, curves = ("return_runs", FINETUNE_CURVES) if "return_runs" in base else ("return_agents", CURVES)
+    final, curves = {"pretrain": ("return_agents", CURVES), "finetune": ("return_runs", FINETUNE_CURVES)}[stage]
     strata = base.get("strata")
     out = {"baseline": base["precision"], "precision": other["precision"],
            "speedup": base["wall_s"] / other["wall_s"],
@@ -164,7 +165,7 @@ def main(argv=None) -> int:
     # the header after the runs: asking JAX for the device makes this process take it
     record = {**record_header("precision_learning"), "stage": a.stage, "task": a.task, "preset": a.preset,
               "extra_args": extra, **({"pretrained_from": str(a.pretrained_from)} if a.pretrained_from else {}),
-              "runs": runs, "comparisons": [compare(runs[0], r) for r in runs[1:]]}
+              "runs": runs, "comparisons": [compare(runs[0], r, a.stage) for r in runs[1:]]}
     write_json(a.out, record)
     brief = {k: v for k, v in record.items() if k != "runs"}
     print(json.dumps(brief, indent=1))
