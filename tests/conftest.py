@@ -1,3 +1,4 @@
+import functools
 import gc
 import os
 import sys
@@ -49,14 +50,23 @@ def clear_cached_programs() -> None:
     gc.collect()
 
 
+@functools.cache
+def _map_limit() -> int | None:
+    try:
+        with open("/proc/sys/vm/max_map_count") as f:
+            return int(f.read())
+    except (OSError, ValueError):
+        return None
+
+
 def memory_maps() -> tuple[int, int] | None:
     """(this process's memory maps, the kernel's limit vm.max_map_count), or None off Linux."""
+    if (limit := _map_limit()) is None:
+        return None
     try:
         with open("/proc/self/maps", "rb") as f:
-            n = sum(1 for _ in f)
-        with open("/proc/sys/vm/max_map_count") as f:
-            return n, int(f.read())
-    except (OSError, ValueError):
+            return sum(1 for _ in f), limit
+    except OSError:
         return None
 
 
