@@ -1,4 +1,3 @@
-import functools
 import gc
 import os
 import sys
@@ -50,8 +49,7 @@ def clear_cached_programs() -> None:
     gc.collect()
 
 
-@functools.cache
-def _map_limit() -> int | None:
+def _read_map_limit() -> int | None:
     try:
         with open("/proc/sys/vm/max_map_count") as f:
             return int(f.read())
@@ -59,13 +57,17 @@ def _map_limit() -> int | None:
         return None
 
 
+MAP_LIMIT = _read_map_limit()
+"""the kernel's memory-map limit, vm.max_map_count (None off Linux)"""
+
+
 def memory_maps() -> tuple[int, int] | None:
-    """(this process's memory maps, the kernel's limit vm.max_map_count), or None off Linux."""
-    if (limit := _map_limit()) is None:
+    """(this process's memory maps, MAP_LIMIT), or None off Linux."""
+    if MAP_LIMIT is None:
         return None
     try:
         with open("/proc/self/maps", "rb") as f:
-            return sum(1 for _ in f), limit
+            return sum(1 for _ in f), MAP_LIMIT
     except OSError:
         return None
 
