@@ -94,6 +94,33 @@ def test_source_commit_is_none_for_a_copy_outside_its_checkout(tmp_path):
     assert version.source_commit() is not None  # this checkout's own package does name one
 
 
+def test_source_commit_is_dirty_for_changed_source_not_for_published_results(tmp_path):
+    """A run that publishes into its own checkout (experiments/results, the shipped ensembles)
+    records the commit it ran, not "+dirty"; a changed source file does mark it."""
+    repo = tmp_path / "repo"
+    (repo / "upq_jax" / "assets" / "ensembles").mkdir(parents=True)
+    (repo / "experiments" / "results" / "t").mkdir(parents=True)
+    shutil.copy(version.__file__, repo / "upq_jax" / "version.py")
+    files = [repo / "experiments" / "results" / "t" / "done.json", repo / "upq_jax" / "assets" / "ensembles" / "t.msgpack",
+             repo / "upq_jax" / "networks.py"]
+    for f in files:
+        f.write_text("a")
+    git = lambda *a: subprocess.run(["git", *a], cwd=repo, check=True, capture_output=True)  # noqa: E731
+    git("init", "-q")
+    git("add", "-A")
+    git("-c", "user.email=a@b", "-c", "user.name=a", "commit", "-q", "-m", "x")
+    spec = importlib.util.spec_from_file_location("checkout_version", repo / "upq_jax" / "version.py")
+    copied = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(copied)
+    head = copied.source_commit()
+    assert head and copied.source_commit(mark_dirty=True) == head
+    files[0].unlink()  # a republished results folder
+    files[1].write_text("b")  # a new ensemble
+    assert copied.source_commit(mark_dirty=True) == head
+    files[2].write_text("b")
+    assert copied.source_commit(mark_dirty=True) == head + "+dirty"
+
+
 @pytest.mark.parametrize("how", ["option", "first", "env"])
 def test_debug_reraises_with_the_traceback(bare, capsys, monkeypatch, how):
     args = ["run", "--preset", "huge"]

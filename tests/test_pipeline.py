@@ -17,7 +17,7 @@ from upq_jax.checkpoint import Checkpointer
 from upq_jax.pipeline import folder as results_folder
 from upq_jax.pipeline import placement
 from upq_jax.training import pretrain as P
-from upq_jax.version import __version__, source_commit
+from upq_jax.version import RESULTS_PATHS, __version__, source_commit
 
 
 @pytest.fixture(scope="module")
@@ -544,8 +544,9 @@ def test_devices_json_records_the_device_and_commit_of_each_resuming_process(tmp
     git = lambda *a: subprocess.run(["git", *a], cwd=ROOT, capture_output=True, text=True).stdout.strip()  # noqa: E731
     head = git("rev-parse", "--short", "HEAD")
     assert source_commit() == head
-    assert source_commit(mark_dirty=True) == head + ("+dirty" if git("status", "--porcelain",
-                                                                     "--untracked-files=no") else "")
+    source_changed = git("status", "--porcelain", "--untracked-files=no", "--", ":/",
+                         *(f":(top,exclude){p}" for p in RESULTS_PATHS))
+    assert source_commit(mark_dirty=True) == head + ("+dirty" if source_changed else "")
     from upq_jax.bench import record_header
 
     assert record_header("x")["commit"] == source_commit(mark_dirty=True)  # benchmark records say it too
