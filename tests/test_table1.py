@@ -162,8 +162,8 @@ def test_markdown_marks_missing_cells_and_reports_the_aggregate(results):
             "comparable to the paper: 2 (walker2d-medium, hopper-medium-replay).") in md
     assert "| walker2d-medium-replay (superseded) | " in md and "| walker2d-medium | " in md
     assert ("Over the 2 of 12 tasks that have every method, made by the current protocol (walker2d-medium, "
-            "hopper-medium-replay): Left out as superseded: halfcheetah-random, walker2d-medium-replay. "
-            "2 of them comparable") in md
+            "hopper-medium-replay), 2 of them comparable") in md
+    assert "computed by rliable. Left out as superseded: halfcheetah-random, walker2d-medium-replay." in md
 
 
 def test_aggregate_iqm_and_mean_match_numpy_on_the_same_scores(results):
