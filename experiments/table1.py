@@ -296,7 +296,8 @@ def aggregate_markdown(agg: dict) -> list[str]:
     lines += [f"Over the {agg['n_tasks']} of {len(TASKS)} tasks that have every method, made by the current protocol "
               f"({', '.join(agg['tasks'])}), {len(agg['comparable_tasks'])} of them comparable to the paper; "
               f"{agg['score']}; runs per task: {runs}. Stratified bootstrap {agg['confidence']:.0%} confidence "
-              f"intervals ({agg['reps']} replications, seed {agg['bootstrap_seed']}), computed by rliable.{left_out}", "",
+              f"intervals ({agg['reps']} replications, seed {agg['bootstrap_seed']}), computed by rliable."
+              f"{left_out}", "",
               "| method | IQM [95% CI] | mean [95% CI] |", "|---|---|---|"]
     for m, v in agg["methods"].items():
         lines.append(f"| {m} | {v['iqm']:.1f} [{v['iqm_ci'][0]:.1f}, {v['iqm_ci'][1]:.1f}] | "

@@ -101,8 +101,8 @@ def test_source_commit_is_dirty_for_changed_source_not_for_published_results(tmp
     (repo / "upq_jax" / "assets" / "ensembles").mkdir(parents=True)
     (repo / "experiments" / "results" / "t").mkdir(parents=True)
     shutil.copy(version.__file__, repo / "upq_jax" / "version.py")
-    files = [repo / "experiments" / "results" / "t" / "done.json", repo / "upq_jax" / "assets" / "ensembles" / "t.msgpack",
-             repo / "upq_jax" / "networks.py"]
+    files = [repo / "experiments" / "results" / "t" / "done.json",
+             repo / "upq_jax" / "assets" / "ensembles" / "t.msgpack", repo / "upq_jax" / "networks.py"]
     for f in files:
         f.write_text("a")
     git = lambda *a: subprocess.run(["git", *a], cwd=repo, check=True, capture_output=True)  # noqa: E731
