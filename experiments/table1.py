@@ -83,11 +83,18 @@ from upq_jax.pipeline.ensembles import ENV_VAR, ensemble_dir
 from upq_jax.pipeline.folder import stage_devices
 from upq_jax.pipeline.plots import plot_figure2
 from upq_jax.pipeline.publish import PublishError, publish
-from upq_jax.pipeline.report import comparable, overrides, same_protocol, sample_std, superseded
+from upq_jax.pipeline.report import (
+    LAST_EVALS,
+    comparable,
+    last_evals_mean,
+    overrides,
+    same_protocol,
+    sample_std,
+    superseded,
+)
 from upq_jax.pipeline.restore import pretraining_differences
 
 BETAS = (0.1, 0.01, 0.001, 0.0)
-LAST = 10  # evaluations averaged in last10_mean
 COLUMNS = ("task", "method", "seeds", "return_mean", "return_std", "last10_mean", "score", "paper", "paper_score",
            "env_steps", "dataset_source", "comparable", "protocol", "device")
 
@@ -165,7 +172,7 @@ def collect(results: Path, preset: str) -> tuple[list[dict], dict, dict]:
         task_curves = curves(read_evaluations(folder))
         for method, (steps, ret) in task_curves.items():
             done = [r[np.isfinite(r)] for r in ret]
-            have[method] = (np.array([r[-1] for r in done]), float(np.mean([r[-LAST:].mean() for r in done])),
+            have[method] = (np.array([r[-1] for r in done]), last_evals_mean(done),
                             int(steps[np.isfinite(ret).any(0)][-1]))
         info = {}
         if have:
@@ -270,7 +277,8 @@ def to_markdown(rows: list[dict], agg: dict) -> str:
               "(superseded): made on a dataset of an older recipe or with CQL's older estimator (the protocol "
               "column below says which); kept until the task is made again, and left out of the aggregate.",
               "", "## Every cell", "",
-              f"last {LAST}: each seed's mean of its last {LAST} evaluations, averaged over seeds; normalised: "
+              f"last {LAST_EVALS}: each seed's mean of its last {LAST_EVALS} evaluations, averaged over seeds; "
+              "normalised: "
               "D4RL score of the final mean; comparable: the paper preset, unchanged but for seeds and betas, "
               "on D4RL's data.", "",
               "| task | method | seeds | final return | last 10 | normalised | paper | paper normalised | "

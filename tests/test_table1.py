@@ -312,3 +312,14 @@ def test_without_rliable_it_stops_before_running_anything(monkeypatch, tmp_path,
     assert e.value.code == 2 and not ran and not (tmp_path / "o").exists()
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert "the aggregate needs rliable" in err and "pip install" in err
+
+
+def test_last_evals_mean_averages_each_runs_own_last_ten():
+    """The "last 10" of summaries and Table 1: per run, then over runs, runs of unequal length."""
+    from upq_jax.pipeline.report import LAST_EVALS, last_evals_mean
+
+    rng = np.random.default_rng(0)
+    runs = [rng.normal(size=n) for n in (14, 12, 6)]  # the last has fewer than LAST_EVALS
+    want = (runs[0][-10:].mean() + runs[1][-10:].mean() + runs[2].mean()) / 3
+    assert LAST_EVALS == 10 and last_evals_mean(runs) == pytest.approx(want, rel=1e-12)
+    assert last_evals_mean(np.stack([runs[0], runs[0] + 1.0])) == pytest.approx(runs[0][-10:].mean() + 0.5)
