@@ -39,7 +39,8 @@ the pipeline's default layout) and writes into --out (default experiments/result
   the dataset's source, whether the folder is comparable to the paper (the paper preset,
   unchanged but for seeds and betas, on D4RL's data: `upq_jax.pipeline.report.comparable`), its
   ``protocol`` ("current", or "superseded: " and why: a dataset of an older recipe or CQL's older
-  estimator, `upq_jax.pipeline.report.superseded`) and the device that ran it. The CQL row is
+  estimator, `upq_jax.pipeline.report.superseded`; for the fine-tuning cells also episodes that
+  ran on across epochs, `finetune_superseded`) and the device that ran it. The CQL row is
   the pretrained agents' final evaluation (``seeds`` counts the agents; no online steps, no
   last-10 mean).
 - table1.md: the same, as Table 1 (ours beside the paper's; superseded tasks marked) and one
@@ -86,6 +87,7 @@ from upq_jax.pipeline.publish import PublishError, publish
 from upq_jax.pipeline.report import (
     LAST_EVALS,
     comparable,
+    finetune_superseded,
     last_evals_mean,
     overrides,
     same_protocol,
@@ -174,16 +176,18 @@ def collect(results: Path, preset: str) -> tuple[list[dict], dict, dict]:
             done = [r[np.isfinite(r)] for r in ret]
             have[method] = (np.array([r[-1] for r in done]), last_evals_mean(done),
                             int(steps[np.isfinite(ret).any(0)][-1]))
-        info = {}
+        info, protocol = {}, {}
         if have:
             run_preset = cfg.get("preset", preset)
-            old = superseded(cfg, data)
+            old = superseded(cfg, data)  # the data's and CQL's; the fine-tuning cells' own after them, once run
+            protocol = {"CQL": old, "online": old + (finetune_superseded(cfg) if task_curves else [])}
             info = {"dataset_source": data.get("source"), "device": stage_devices(folder),
-                    "comparable": comparable(run_preset, overrides(folder, run_preset), data.get("source")),
-                    "protocol": "superseded: " + "; ".join(old) if old else "current"}
+                    "comparable": comparable(run_preset, overrides(folder, run_preset), data.get("source"))}
             scores[task] = {m: normalized_score(task, v[0]) for m, v in have.items()}
         for method in dict.fromkeys(METHODS + tuple(have)):
-            rows.append(_cell(task, method, *have.get(method, (None, None, None)), info))
+            why = protocol.get("CQL" if method == "CQL" else "online")
+            cell = {**info, "protocol": None if why is None else "superseded: " + "; ".join(why) if why else "current"}
+            rows.append(_cell(task, method, *have.get(method, (None, None, None)), cell))
         if task_curves:
             panels[task] = (task_curves, {m: paper_value(task, m) for m in task_curves})
         elif "CQL" in have:  # a pretraining alone: its CQL cell, fine-tuning to come
@@ -257,6 +261,7 @@ def _num(x, digits: int = 1) -> str:
 def to_markdown(rows: list[dict], agg: dict) -> str:
     by = {(r["task"], r["method"]): r for r in rows}
     tasks = list(dict.fromkeys(r["task"] for r in rows))
+    old_task = lambda t: any(_is_superseded(r) for r in rows if r["task"] == t)  # noqa: E731
     lines = ["# Table 1: average return after online fine-tuning", "",
              "Ours: the final evaluation, mean +- sample std over seeds (n seeds; for CQL, n pretrained agents); "
              "the paper's Table 1 in brackets; \"-\": not run.", "",
@@ -267,15 +272,16 @@ def to_markdown(rows: list[dict], agg: dict) -> str:
             r = by[(t, m)]
             ours = "-" if not r["seeds"] else f"{r['return_mean']:.1f} +- {_num(r['return_std'])} (n={r['seeds']})"
             cells.append(f"{ours} [{_num(r['paper'])}]")
-        lines.append(f"| {t}{' (superseded)' if _is_superseded(by[(t, 'CQL')]) else ''} | " + " | ".join(cells) + " |")
+        lines.append(f"| {t}{' (superseded)' if old_task(t) else ''} | " + " | ".join(cells) + " |")
     ran = [t for t in tasks if by[(t, "CQL")]["comparable"] is not None]
-    current = [t for t in ran if by[(t, "CQL")]["protocol"] == "current"]
+    current = [t for t in ran if not old_task(t)]
     same = [t for t in ran if by[(t, "CQL")]["comparable"]]
     lines += ["", f"Tasks with results: {len(ran)} of {len(tasks)}; made by the current protocol: {len(current)}"
               + (f" ({', '.join(current)})" if current else "") + f"; comparable to the paper: {len(same)}"
               + (f" ({', '.join(same)})." if same else "."), "",
-              "(superseded): made on a dataset of an older recipe or with CQL's older estimator (the protocol "
-              "column below says which); kept until the task is made again, and left out of the aggregate.",
+              "(superseded): made on a dataset of an older recipe, with CQL's older estimator, or fine-tuned with "
+              "episodes running on across epochs (the protocol column below says which cells and why); kept until "
+              "the task is made again, and left out of the aggregate.",
               "", "## Every cell", "",
               f"last {LAST_EVALS}: each seed's mean of its last {LAST_EVALS} evaluations, averaged over seeds; "
               "normalised: "

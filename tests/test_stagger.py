@@ -75,9 +75,12 @@ def test_staggered_epochs_make_the_sequential_runs(sweep):
     np.testing.assert_array_equal(*ring)  # the same online transitions, in the same slots
 
 
-def test_a_collection_beside_training_is_the_collection_alone(sweep):
-    """`train_beside_collection` = `train` of one run and `collect` of another, in one program."""
+@pytest.mark.parametrize("reset_each_epoch", [False, True])
+def test_a_collection_beside_training_is_the_collection_alone(sweep, reset_each_epoch):
+    """`train_beside_collection` = `train` of one run and `collect` of another, in one program
+    (episodes running on, or fresh ones each epoch with the last cut)."""
     env, loop, offline, states, hps = sweep
+    loop = dataclasses.replace(loop, reset_each_epoch=reset_each_epoch)
     a, b = stagger.halves(states)
     hp_a, _ = stagger.halves(hps)
     keys = jax.random.split(jax.random.key(5), 2)
@@ -87,6 +90,9 @@ def test_a_collection_beside_training_is_the_collection_alone(sweep):
     np.testing.assert_array_equal(m["eval_return"], m_alone["eval_return"])
     for k in stats_alone:
         np.testing.assert_array_equal(stats[k], stats_alone[k])
+    ring = (b2.replay.online.truncated, b_alone.replay.online.truncated)
+    np.testing.assert_array_equal(*ring)
+    assert np.asarray(ring[0])[:, 19].all() == reset_each_epoch  # the collection's last step: cut or not
     for x, y in zip(_leaves((a2, b2)), _leaves((a_alone, b_alone)), strict=True):
         np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
     assert not np.array_equal(np.asarray(b2.env.obs), np.asarray(b.env.obs))  # it did collect
@@ -112,7 +118,10 @@ def test_the_schedule_refuses_what_it_cannot_run(sweep):
 
 
 def test_the_sequential_schedule_keeps_the_fingerprints_of_stages_made_before_it_existed():
-    assert C.fingerprint(C.FinetuneConfig(), "x") == "54be54de7f689b03"  # as before the field was added
+    as_before = C.FinetuneConfig(reset_each_epoch=False)  # episodes ran on across epochs before the field
+    assert C.fingerprint(as_before, "x") == "54be54de7f689b03"  # as before the fields were added
     data, pre, fine = C.preset("paper")  # at TF32, the pretraining's precision default before float16-activations
+    fine = dataclasses.replace(fine, reset_each_epoch=False)
     assert C.fingerprint(data, dataclasses.replace(pre, precision="default"), fine) == "7d0e351b1413a3a6"
-    assert C.fingerprint(C.FinetuneConfig(schedule="staggered"), "x") != "54be54de7f689b03"
+    assert C.fingerprint(dataclasses.replace(as_before, schedule="staggered"), "x") != "54be54de7f689b03"
+    assert C.fingerprint(C.FinetuneConfig(), "x") != "54be54de7f689b03"  # fresh episodes each epoch: a new stage

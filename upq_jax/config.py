@@ -136,6 +136,9 @@ class FinetuneConfig:
     """gradient updates per epoch and run"""
     first_epoch_multiplier: int = 10
     """the first epoch runs this many times `updates_per_epoch` updates (official code)"""
+    reset_each_epoch: bool = True
+    """each epoch's collection starts fresh episodes, the one still running at its end cut there
+    and bootstrapped (Off2OnRL's rlkit path collector); false: episodes run on across epochs"""
     batch_size: int = 256
     """transitions per update"""
     density_batch_size: int = 256
@@ -271,16 +274,17 @@ UNHASHED = ("eval_on", "ckpt_every")
 """fields that change neither the learning nor any stored result's meaning: a stage resumes
 under a new value (the fingerprint ignores them)"""
 
-HASHED_UNLESS_DEFAULT = {"schedule": "sequential"}
-"""fields added after stages existed, hashed only where they differ from these values, so a
-stage made before keeps its fingerprint (the schedule changes what a checkpoint holds)"""
+HASHED_UNLESS_AS_BEFORE = {"schedule": "sequential", "reset_each_epoch": False}
+"""fields added after stages existed -> the behaviour those stages had: hashed only where they
+differ from it, so a stage made before keeps its fingerprint (the schedule changes what a
+checkpoint holds, reset_each_epoch what a run collects)"""
 
 
 def fingerprint(*parts) -> str:
     """A short stable hash of configs and plain values (what makes a cached stage reusable)."""
     def hashed(p):
         return {k: v for k, v in to_dict(p).items()
-                if k not in UNHASHED and (k not in HASHED_UNLESS_DEFAULT or v != HASHED_UNLESS_DEFAULT[k])}
+                if k not in UNHASHED and (k not in HASHED_UNLESS_AS_BEFORE or v != HASHED_UNLESS_AS_BEFORE[k])}
 
     blob = json.dumps([hashed(p) if dataclasses.is_dataclass(p) else p for p in parts],
                       sort_keys=True, default=str)

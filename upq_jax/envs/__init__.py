@@ -1,7 +1,7 @@
 """Gym-exact Hopper-v3 / Walker2d-v3 / HalfCheetah-v3 in JAX (backends 'mjx' and 'mujoco') and
 the D4RL task registry."""
 
-from upq_jax.envs.core import BACKENDS, DEFAULT_BACKEND, Env, EnvState, PendingStep, make_env
+from upq_jax.envs.core import BACKENDS, DEFAULT_BACKEND, MAX_EPISODE_STEPS, Env, EnvState, PendingStep, make_env
 from upq_jax.envs.registry import (
     D4RL_RETURN_MEANS,
     D4RL_SIZES,
@@ -25,6 +25,7 @@ __all__ = [
     "DATASET_KINDS",
     "ENV_DIMS",
     "ENV_NAMES",
+    "MAX_EPISODE_STEPS",
     "REF_SCORES",
     "REPLAY_SIZES",
     "TASKS",

@@ -210,7 +210,12 @@ def _make(env_name: str, backend: str, max_episode_steps: int, options: tuple) -
     )
 
 
-def make_env(name: str, backend: str = DEFAULT_BACKEND, *, max_episode_steps: int = 1000, **options) -> Env:
+MAX_EPISODE_STEPS = 1000
+"""the tasks' time limit (gym's TimeLimit of Hopper / Walker2d / HalfCheetah-v3, D4RL's episodes)"""
+
+
+def make_env(name: str, backend: str = DEFAULT_BACKEND, *, max_episode_steps: int = MAX_EPISODE_STEPS,
+             **options) -> Env:
     """name: env or task name (see `parse_task`); backend 'mjx' (options: iterations,
     ls_iterations, dtype, impl 'jax' or 'warp') or 'mujoco' (options: nthread). Equal arguments
     give the same Env object."""

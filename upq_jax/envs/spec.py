@@ -33,6 +33,11 @@ class EnvSpec:
     gaussian_qvel_noise: bool  # halfcheetah: qvel noise is noise_scale * N(0, 1)
     forward_reward_weight: float = 1.0
 
+    @property
+    def can_terminate(self) -> bool:
+        """Whether an episode can end before the time limit (an unhealthy state terminates it)."""
+        return any(r is not None for r in (self.z_range, self.angle_range, self.state_range))
+
     def obs(self, qpos, qvel, xp=jnp):
         """qpos [..., nq], qvel [..., nv] -> obs [..., nq - 1 + nv] (x position dropped)."""
         if self.qvel_clip is not None:

@@ -12,7 +12,8 @@ import numpy as np
 from upq_jax import config as C
 from upq_jax.checkpoint import read_jsonl, write_atomic, write_json
 from upq_jax.data.generate.cache import RECIPE
-from upq_jax.envs import normalized_score, parse_task
+from upq_jax.envs import MAX_EPISODE_STEPS, normalized_score, parse_task
+from upq_jax.envs.spec import SPECS
 from upq_jax.paper import method_name, paper_value
 from upq_jax.pipeline.folder import Log, stage_devices
 from upq_jax.pipeline.plots import plot_curves
@@ -69,6 +70,20 @@ def superseded(config: dict, dataset: dict) -> list[str]:
     if next_at != now:
         why.append(f"CQL's next actions scored at {next_at} (now {now})")
     return why
+
+
+def finetune_superseded(config: dict) -> list[str]:
+    """Why a results folder's fine-tuning (its config.json) was made by an older protocol than
+    today's; empty if it was not: episodes that ran on across epochs where each epoch now starts
+    fresh ones (`FinetuneConfig.reset_each_epoch`, Off2OnRL's path collector), on a task where the
+    two differ (its episodes can terminate, or an epoch is not a whole number of time limits)."""
+    fine = config.get("finetune") or {}
+    if fine.get("reset_each_epoch", False) == C.FinetuneConfig().reset_each_epoch:
+        return []
+    steps = fine.get("env_steps_per_epoch", C.FinetuneConfig().env_steps_per_epoch)
+    if not SPECS[parse_task(config["task"])[0]].can_terminate and steps % MAX_EPISODE_STEPS == 0:
+        return []  # every episode lasts the time limit: each epoch starts fresh ones either way
+    return ["fine-tuning's episodes ran on across epochs (now each epoch starts fresh ones, as Off2OnRL's)"]
 
 
 def sample_std(x) -> float | None:

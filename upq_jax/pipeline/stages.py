@@ -148,7 +148,8 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
     eval_on = eval_site(cfg)
     loop_cfg = F.LoopConfig(cfg.env_steps_per_epoch, cfg.updates_per_epoch, cfg.batch_size,
                             cfg.density_batch_size, cfg.sampling, eval_episodes=cfg.eval_episodes,
-                            eval_in="train" if eval_on == "train" else "collect")
+                            eval_in="train" if eval_on == "train" else "collect",
+                            reset_each_epoch=cfg.reset_each_epoch)
     capacity = cfg.online_capacity or cfg.epochs * cfg.env_steps_per_epoch
     key = jax.random.key(cfg.seed)
     k_runs, k_eval = jax.random.split(key)

@@ -55,7 +55,8 @@ class LoopConfig:
     "train" (one step per update, the mujoco backend's physics beside the accelerator's update)"""
     reset_each_epoch: bool = False
     """start fresh episodes at every epoch's collection and mark its last step truncated (rlkit's
-    path collector, which made D4RL's medium-replay data); else episodes run on across epochs"""
+    path collector: Off2OnRL's fine-tuning, and the runs that made D4RL's medium-replay data);
+    else episodes run on across epochs"""
     quantize_actions: bool = False
     """round the collection's actions to float16 before stepping (so a run's exact actions are
     stored in half the bytes: the behaviour runs behind the medium-replay datasets)"""
@@ -136,10 +137,7 @@ def collect(state: FinetuneState, offline: Transition, env, loop: LoopConfig, ev
     n, n_eval = loop.num_envs, (loop.eval_episodes if eval_key is not None else 0)
     length = max(loop.env_steps, env.max_episode_steps) if n_eval else loop.env_steps
     eval_env = env.reset(eval_key, n_eval) if n_eval else None
-    train_env = state.env
-    if loop.reset_each_epoch:
-        k_collect, k_reset = jax.random.split(k_collect)
-        train_env = env.reset(k_reset, n)
+    k_collect, train_env = _collection_start(env, loop, k_collect, state.env)
     first = env.qpos_qvel(train_env) if loop.record_starts else None
     env_state = pytree.concat(train_env, eval_env) if n_eval else train_env
 
@@ -157,10 +155,7 @@ def collect(state: FinetuneState, offline: Transition, env, loop: LoopConfig, ev
         if n_eval:
             acc = rollout_tally(acc, None, jax.tree.map(lambda x: x[n:], tr))
         done = tr.terminated[:n] | tr.truncated[:n]
-        train = jax.tree.map(lambda x: x[:n], tr)
-        if loop.reset_each_epoch:  # the episode running at the epoch's end is cut there
-            cut = (t == loop.env_steps - 1) & ~train.terminated
-            train = train.replace(truncated=train.truncated | cut)
+        train = _cut_at_epoch_end(jax.tree.map(lambda x: x[:n], tr), t, loop)
         after = jax.tree.map(lambda x: x[:n], env.qpos_qvel(new_env)) if loop.record_starts else ()
         return (new_env, acc), (train, done, new_env.last_return[:n], after)
 
@@ -175,6 +170,24 @@ def collect(state: FinetuneState, offline: Transition, env, loop: LoopConfig, ev
     if n_eval:
         stats["eval_return"] = acc[1]
     return new_state, stats
+
+
+def _collection_start(env, loop: LoopConfig, key, env_state):
+    """(the collection's key, the envs it starts from): with `loop.reset_each_epoch` fresh
+    episodes (rlkit's path collector), else the episodes the last collection left running."""
+    if loop.reset_each_epoch:
+        key, k_reset = jax.random.split(key)
+        env_state = env.reset(k_reset, loop.num_envs)
+    return key, env_state
+
+
+def _cut_at_epoch_end(tr: Transition, t, loop: LoopConfig) -> Transition:
+    """With `loop.reset_each_epoch`, the episode still running at the collection's last step
+    (t) is cut there: marked truncated, so its last transition bootstraps."""
+    if not loop.reset_each_epoch:
+        return tr
+    cut = (t == loop.env_steps - 1) & ~tr.terminated
+    return tr.replace(truncated=tr.truncated | cut)
 
 
 def _collection_action(spec, actor, obs, key, loop: LoopConfig):
@@ -242,8 +255,8 @@ def train_beside_collection(state: FinetuneState, hp: FinetuneHParams, collector
     if loop.env_steps > loop.updates:
         raise ValueError(f"a collection beside the updates needs env_steps <= updates, got {loop.env_steps} > "
                          f"{loop.updates}")
-    if loop.reset_each_epoch or loop.record_starts:
-        raise ValueError("a collection beside the updates supports neither reset_each_epoch nor record_starts")
+    if loop.record_starts:
+        raise ValueError("a collection beside the updates does not support record_starts")
     return _train(state, hp, offline, n_chunks, loop, env, eval_key, collector)
 
 
@@ -295,7 +308,7 @@ def _train(state, hp, offline, n_chunks, loop: LoopConfig, env=None, eval_key=No
             out = ()
             if collector is not None:
                 c_env, c_tr = jax.tree.map(lambda x: x[:n], (new_env, tr))
-                out = (c_tr, c_tr.terminated | c_tr.truncated, c_env.last_return)
+                out = (_cut_at_epoch_end(c_tr, t, loop), c_tr.terminated | c_tr.truncated, c_env.last_return)
                 new_env, tr = jax.tree.map(lambda x: x[n:], (new_env, tr))
             if rollout is not None:
                 rollout = rollout_tally(rollout, new_env, tr)
@@ -305,13 +318,13 @@ def _train(state, hp, offline, n_chunks, loop: LoopConfig, env=None, eval_key=No
         if collector is not None:
             beside = max(beside, loop.env_steps)
             c_key, k_collect = jax.random.split(collector.key)
+            k_collect, c_env = _collection_start(env, loop, k_collect, collector.env)
             c_keys = jax.random.split(k_collect, loop.env_steps)  # collect's keys; held envs' after
             c_keys = jnp.concatenate([c_keys, jnp.broadcast_to(c_keys[-1:], (beside - loop.env_steps,))])
         else:
-            c_keys = None  # no collection: an empty pytree in the scan's inputs
+            c_keys, c_env = None, None  # no collection: empty pytrees in the scan's inputs
         keys = keys_of(0)
         rollout = rollout_init(env.reset(eval_key, loop.eval_episodes)) if eval_key is not None else None
-        c_env = collector.env if collector is not None else None
         xs = (keys[:beside], jnp.arange(beside), c_keys)
         (inner, rollout, c_env), (m, out) = jax.lax.scan(step_beside_env, (inner, rollout, c_env), xs)
         if beside < loop.updates:
