@@ -9,10 +9,12 @@ Running: each task of --tasks (default: the 12 of `upq_jax.envs.TASKS`) goes thr
 product's CLI, ``python -m upq_jax run --task T --preset paper --finetune.seeds 4
 --finetune.betas 0.1 0.01 0.001 0 --out <work>/<T>`` (options after ``--`` are passed on),
 one process per task. A task whose published folder ``<results>/<T>`` has a
-``finetune/done.json`` holding every requested (beta, seed) is not started again; any other is
+``finetune/done.json`` holding every requested (beta, seed) is not started again, unless it was
+made by an older protocol (the protocol column below): then it is made again, from its
+published pretraining where only the fine-tuning is superseded; any other is
 handed to the pipeline, which skips its finished stages and resumes an unfinished one (a folder
 made with other settings stops with the pipeline's error; pass ``-- --force`` to redo it). A task
-whose published folder holds only a finished pretraining at the preset's settings (CQL's
+whose published folder holds a finished pretraining at the preset's settings (CQL's
 precision may be TF32 or float16-activations, which learn the same; no ``--pretrain.*`` option
 passed) is fine-tuned from it: ``run --pretrained-from <results>/<T>``
 restores that pretraining and its shipped ensemble (`upq_jax.pipeline.restore`) instead of
@@ -160,14 +162,19 @@ def _cell(task: str, method: str, final: np.ndarray | None, last10: float | None
     return {c: row.get(c) for c in COLUMNS}
 
 
+def config_and_dataset(folder: Path) -> tuple[dict, dict]:
+    """A results folder's config.json and dataset.json ({} where missing)."""
+    return tuple(json.loads(p.read_text()) if p.exists() else {}
+                 for p in (folder / "config.json", folder / "dataset.json"))
+
+
 def collect(results: Path, preset: str) -> tuple[list[dict], dict, dict]:
     """(table rows for every task x method, Figure 2 panels, task -> method -> per-seed final
     normalised scores) from the results folders alone."""
     rows, panels, scores = [], {}, {}
     for task in TASKS:
         folder = task_folder(results, task, preset)
-        cfg = json.loads((folder / "config.json").read_text()) if (folder / "config.json").exists() else {}
-        data = json.loads((folder / "dataset.json").read_text()) if (folder / "dataset.json").exists() else {}
+        cfg, data = config_and_dataset(folder)
         have = {}  # method -> (final returns [seeds], last-10 mean, env steps)
         if (cql := cql_returns(folder)) is not None:
             have["CQL"] = (cql, None, 0)
@@ -387,8 +394,12 @@ def _run_task(task: str, results: Path, work: Path, ensembles: Path | None, pres
     """`run_missing` for one task: whether it is finished and published (or was already)."""
     folder, run_dir = task_folder(results, task, preset), work / task
     if finished(folder, seeds, betas):
-        print(f"[table1] {task}: fine-tuned already in {folder}; skipped", file=sys.stderr)
-        return True
+        cfg, data = config_and_dataset(folder)
+        why = superseded(cfg, data) + finetune_superseded(cfg)
+        if not why:
+            print(f"[table1] {task}: fine-tuned already in {folder}; skipped", file=sys.stderr)
+            return True
+        print(f"[table1] {task}: {folder} is superseded ({'; '.join(why)}); making it again", file=sys.stderr)
     if not finished(run_dir, seeds, betas):
         cmd = [sys.executable, "-m", "upq_jax", "run", "--task", task, "--preset", preset, "--finetune.seeds",
                str(seeds), "--finetune.betas", *map(str, betas), "--out", str(run_dir), *extra]

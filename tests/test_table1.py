@@ -65,6 +65,16 @@ def test_a_published_pretraining_at_the_presets_settings_is_taken_up(monkeypatch
     assert "--pretrained-from" in run_args()[0]  # an interrupted run from it resumes with the same options
     (work / "hopper-medium" / "pretrain" / "restored.json").unlink()
     assert "--pretrained-from" not in run_args()[0]  # the run's own pretraining is resumed instead
+    shutil.rmtree(work)
+    fake_folder(root / "hopper-medium", "hopper-medium", np.ones((4, 4, N_EVALS)), np.ones(4),
+                config={"pretrain": paper})  # fine-tuned with every seed and beta
+    _write(root / "hopper-medium" / "pretrain" / "ensemble.json", {"file": "hopper-medium.msgpack", "sha256": "s"})
+    calls.clear()
+    table1.run_missing(["hopper-medium"], root, work, ens, "paper", 4, BETAS, [])
+    assert calls == []  # done by the current protocol: skipped
+    _write(root / "hopper-medium" / "config.json", {"task": "hopper-medium", "pretrain": paper, "finetune": {}})
+    cmd, _ = run_args()  # its episodes ran on across epochs: the sweep again, from its pretraining
+    assert cmd[-2:] == ["--pretrained-from", str(root / "hopper-medium")]
 
 
 def fake_folder(folder, task, returns, agents, tidy=False, config=None, source="d4rl"):

@@ -77,9 +77,9 @@ def finetune_superseded(config: dict) -> list[str]:
     today's; empty if it was not: episodes that ran on across epochs where each epoch now starts
     fresh ones (`FinetuneConfig.reset_each_epoch`, Off2OnRL's path collector), on a task where the
     two differ (its episodes can terminate, or an epoch is not a whole number of time limits)."""
-    fine = config.get("finetune") or {}
-    if fine.get("reset_each_epoch", False) == C.FinetuneConfig().reset_each_epoch:
-        return []
+    fine = config.get("finetune")
+    if fine is None or fine.get("reset_each_epoch", False) == C.FinetuneConfig().reset_each_epoch:
+        return []  # (no fine-tuning settings recorded: nothing to judge)
     steps = fine.get("env_steps_per_epoch", C.FinetuneConfig().env_steps_per_epoch)
     if not SPECS[parse_task(config["task"])[0]].can_terminate and steps % MAX_EPISODE_STEPS == 0:
         return []  # every episode lasts the time limit: each epoch starts fresh ones either way
