@@ -193,6 +193,12 @@ MUTANTS = [
       "n_chunks = cfg.first_epoch_multiplier if e == 0 else 1", "n_chunks = 1",
       ("test_pipeline.py::test_finetune_stage_runs_the_first_epoch_first_epoch_multiplier_times",
        "test_pipeline.py::test_run_end_to_end_then_cached")),
+    M("finetune-episodes-run-on", "drop", "pipeline/stages.py", "reset_each_epoch=cfg.reset_each_epoch)",
+      "reset_each_epoch=False)",
+      ("test_pipeline.py::test_finetune_stage_runs_the_first_epoch_first_epoch_multiplier_times",)),
+    M("collection-keeps-the-running-episode", "drop", "training/finetune.py",
+      "env_state = env.reset(k_reset, loop.num_envs)", "env_state = env_state",
+      ("test_stagger.py::test_a_collection_beside_training_is_the_collection_alone",)),
     # ---- training/evaluate.py and pretraining's evaluation
     M("eval-plays-on-after-termination", "drop", "training/evaluate.py",
       "return state, ret, length, alive & ~(tr.terminated | tr.truncated)",

@@ -217,9 +217,11 @@ def test_finetune_stage_runs_the_first_epoch_first_epoch_multiplier_times(tmp_pa
     from upq_jax.networks import AgentSpec
     from upq_jax.training import finetune as F
 
-    chunks = []
+    chunks, loops = [], []
 
     def fake_epoch_fn(env, loop, phase="epoch", mesh=None, evaluate=False):
+        loops.append(loop)
+
         def epoch(states, hps, offline, n_chunks, *eval_keys):
             assert bool(eval_keys) == evaluate
             chunks.append(int(n_chunks))
@@ -240,6 +242,12 @@ def test_finetune_stage_runs_the_first_epoch_first_epoch_multiplier_times(tmp_pa
                    "--finetune.first-epoch-multiplier", "3"], capsys=None)
     assert rc == 0
     assert chunks == [3, 1, 1, 1]
+    assert loops and all(loop.reset_each_epoch for loop in loops)  # fresh episodes each epoch, as Off2OnRL
+    loops.clear()
+    rc, _ = run(["finetune", "--task", "hopper-medium", "--preset", "test", "--data.dataset", str(hopper_file),
+                 "--no-progress", "--ensemble", str(ens), "--out", str(tmp_path / "r2"), "--finetune.epochs", "1",
+                 "--finetune.no-reset-each-epoch"], capsys=None)
+    assert rc == 0 and loops and not any(loop.reset_each_epoch for loop in loops)
 
 
 @pytest.mark.slow

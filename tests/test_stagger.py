@@ -93,6 +93,8 @@ def test_a_collection_beside_training_is_the_collection_alone(sweep, reset_each_
     ring = (b2.replay.online.truncated, b_alone.replay.online.truncated)
     np.testing.assert_array_equal(*ring)
     assert np.asarray(ring[0])[:, 19].all() == reset_each_epoch  # the collection's last step: cut or not
+    first = np.asarray(b2.replay.online.obs)[:, 0]  # the collection's first step: a fresh episode or the running one
+    assert (not np.allclose(first, np.asarray(b.env.obs)[:, 0])) == reset_each_epoch
     for x, y in zip(_leaves((a2, b2)), _leaves((a_alone, b_alone)), strict=True):
         np.testing.assert_allclose(x, y, rtol=1e-6, atol=1e-7)
     assert not np.array_equal(np.asarray(b2.env.obs), np.asarray(b.env.obs))  # it did collect
