@@ -78,8 +78,11 @@ def finetune_superseded(config: dict) -> list[str]:
     fresh ones (`FinetuneConfig.reset_each_epoch`, Off2OnRL's path collector), on a task where the
     two differ (its episodes can terminate, or an epoch is not a whole number of time limits)."""
     fine = config.get("finetune")
-    if fine is None or fine.get("reset_each_epoch", False) == C.FinetuneConfig().reset_each_epoch:
-        return []  # (no fine-tuning settings recorded: nothing to judge)
+    if fine is None:
+        return []  # no fine-tuning settings recorded: nothing to judge
+    before = C.HASHED_UNLESS_AS_BEFORE["reset_each_epoch"]  # how a folder made before the field ran
+    if fine.get("reset_each_epoch", before) == C.FinetuneConfig().reset_each_epoch:
+        return []
     steps = fine.get("env_steps_per_epoch", C.FinetuneConfig().env_steps_per_epoch)
     if not SPECS[parse_task(config["task"])[0]].can_terminate and steps % MAX_EPISODE_STEPS == 0:
         return []  # every episode lasts the time limit: each epoch starts fresh ones either way
