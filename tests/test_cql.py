@@ -121,3 +121,27 @@ def test_pretrain_eval_in_one_batch_equals_each_policy_alone():
     alone, _ = episode_returns(env, mean_mu, states.actor, k_ens, 2)
     np.testing.assert_allclose(ens_ret, alone, rtol=1e-5)
     assert agent_ret.shape == (3, 2) and ens_ret.shape == (2,)
+
+
+def test_q_bound_is_the_discounted_reward_bound_and_names_the_first_agent_past_it():
+    from upq_jax.training.pretrain import diverging_agent, q_bound
+
+    assert q_bound(np.array([-3.0, 2.0, 0.5]), 0.99, 2.0) == pytest.approx(2 * 3.0 / 0.01)
+    assert q_bound(np.array([0.2, -0.1]), 0.9, 1.0) == pytest.approx(1.0 / 0.1)  # the floor of 1 on max|r|
+    assert q_bound(np.array([5.0]), 0.99, 0.0) == float("inf")
+    assert diverging_agent(np.array([250.0, -700.0, 800.0]), 600.0) == 1
+    assert diverging_agent(np.array([250.0, -599.0]), 600.0) is None
+    assert diverging_agent(np.array([1e30]), float("inf")) is None
+
+
+@pytest.mark.parametrize("floor", [-20.0, -5.0])
+def test_the_actor_clips_its_log_std_at_the_specs_floor(floor):
+    spec = AgentSpec(3, 2, (8,), log_std_min=floor)
+    params = spec.init_actor(jax.random.key(0))
+    out = params["MLP_0"]["Dense_1"]
+    params["MLP_0"]["Dense_1"] = {"kernel": out["kernel"] * 0, "bias": jnp.array([0.3, -0.4, -100.0, 1.0])}
+    mu, log_std = spec.actor_apply(params, jnp.ones((5, 3)))
+    np.testing.assert_array_equal(np.asarray(log_std), np.tile([floor, 1.0], (5, 1)))
+    np.testing.assert_array_equal(np.asarray(mu), np.tile(np.float32([0.3, -0.4]), (5, 1)))
+    with pytest.raises(ValueError, match="log_std_min must be below the log std's ceiling 2.0, got 2.0"):
+        AgentSpec(3, 2, log_std_min=2.0)

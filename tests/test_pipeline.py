@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -600,3 +601,40 @@ def test_generated_datasets_of_other_settings_get_their_own_folders(tmp_path, mo
     st = P_.Stages("hopper-medium", "data", C.DataConfig(seed=1), C.PretrainConfig(), C.FinetuneConfig(), tmp_path,
                    progress=False)
     assert P_.resolve(st, log=lambda s: None)[1].source == "generated" and len(made) == 4  # found, not remade
+
+
+def test_pretraining_stops_when_an_agents_q_leaves_the_reward_bound(tmp_path, hopper_file, monkeypatch, capsys):
+    """The stage checks every epoch's per-agent Q on the data against `pretrain.q_bound` (here
+    patched tiny, so a fresh critic's first epoch is past it) and stops with a one-line error."""
+    bounds = []
+    real = P.q_bound
+    monkeypatch.setattr(P, "q_bound", lambda *a: bounds.append(real(*a)) or 1e-9)
+    base = ["pretrain", "--task", "hopper-medium", "--preset", "test", "--data.dataset", str(hopper_file),
+            "--no-progress", "--out", str(tmp_path / "r")]
+    rc, cap = run(base, capsys)
+    assert rc == 2
+    assert bounds == [pytest.approx(2.0 * max(1.0, float(np.abs(_rewards(hopper_file)).max())) / 0.01)]
+    line = cap.err.strip().splitlines()[-1]
+    assert re.fullmatch(r"error: pretrain: agent 0's mean Q on the data's actions reached \S+, past \+-1e-09 \(2 x "
+                        r"max\(1, max\|r\|\) / \(1 - gamma\)\) in epoch 1 \(update steps 1-20\); last checkpoint: "
+                        r"none; its critic diverges: another --pretrain.seed or --pretrain.min-q-weight may train "
+                        r"\(--pretrain.q-limit 0: no limit\)", line), line
+
+
+def _rewards(path):
+    import h5py
+
+    with h5py.File(path) as f:
+        return np.asarray(f["rewards"])
+
+
+def test_pretraining_trains_its_actors_with_the_log_std_floor_asked_for(tmp_path, hopper_file, capsys):
+    base = ["pretrain", "--task", "hopper-medium", "--preset", "test", "--data.dataset", str(hopper_file),
+            "--no-progress", "--pretrain.log-std-min", "-5"]
+    rc, cap = run(base + ["--out", str(tmp_path / "r")], capsys)
+    assert rc == 0, cap.err
+    _, _, meta = P.load_ensemble(tmp_path / "r" / "pretrain" / "ensemble.msgpack")
+    assert meta["log_std_min"] == -5.0
+    rc, cap = run(base[:-1] + ["2", "--out", str(tmp_path / "bad")], capsys)
+    assert rc == 2
+    assert cap.err.strip() == "error: --pretrain.log-std-min must be below 2 (the log std's ceiling), got 2.0"

@@ -16,7 +16,7 @@ from upq_jax.pipeline import Stages
 from upq_jax.pipeline.datasets import data_fingerprint
 from upq_jax.pipeline.folder import pretrain_fingerprints
 from upq_jax.pipeline.publish import packed_metrics, publish
-from upq_jax.pipeline.restore import RestoreError, restore_pretraining
+from upq_jax.pipeline.restore import RestoreError, pretraining_differences, restore_pretraining
 
 INFO = types.SimpleNamespace(source="generated", path="/there/hopper_medium-v2.hdf5", n_transitions=4000,
                              return_mean=123.25)
@@ -138,3 +138,12 @@ def test_run_pretrained_from_a_published_folder_fine_tunes_from_its_shipped_ense
     rc, cap = run(["run", *base, "--out", str(tmp_path / "third"), "--pretrain.epochs", "3",
                    "--pretrained-from", str(tmp_path / "pub")], capsys)
     assert rc == 2 and "its pretraining differs from this run's in epochs (2 there, 3 here)" in cap.err
+
+
+def test_pretraining_differences_leave_out_the_fields_that_change_no_result():
+    theirs = C.to_dict(C.PretrainConfig(epochs=2, ckpt_every=7, eval_on="device"))
+    del theirs["q_limit"], theirs["log_std_min"]  # a folder published before the fields existed
+    assert pretraining_differences({"pretrain": theirs}, C.PretrainConfig(epochs=3)) == {"epochs": (2, 3)}
+    assert pretraining_differences({"pretrain": theirs}, C.PretrainConfig(epochs=2, log_std_min=-5.0)) == {
+        "log_std_min": (-20.0, -5.0)}  # the value it had before the field existed
+    assert set(C.UNHASHED) >= {"ckpt_every", "eval_on", "q_limit"}

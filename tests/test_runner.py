@@ -308,3 +308,17 @@ def test_metrics_file_rewrites_an_older_row_from_since(tmp_path):
     assert "return" not in read_jsonl(tmp_path / "m.jsonl")[2]
     f.write(rows, since=2)
     assert read_jsonl(tmp_path / "m.jsonl") == rows
+
+
+def test_a_check_message_stops_the_run_like_a_non_finite_metric(tmp_path):
+    loop = _toy_loop(tmp_path, 5)
+    loop.check = lambda m: (f"loss {float(m['loss']):.3g} past 1e-9", "do this") if m["loss"] > 1e-9 else None
+    with pytest.raises(runner.TrainingDiverged, match=r"^toy: loss \S+ past 1e-9 in epoch 1 \(update steps 1-10\); "
+                                                      r"last checkpoint: none; do this$"):
+        runner.run(loop, _init())
+    loop = _toy_loop(tmp_path / "b", 4)
+    seen = []
+    loop.check = lambda m: seen.append(float(m["loss"])) or ((f"loss {seen[-1]:.3g}", "") if len(seen) == 3 else None)
+    with pytest.raises(runner.TrainingDiverged, match=r"loss \S+ in epoch 3 \(update steps 21-30\); .*ckpt/2$"):
+        runner.run(loop, _init())
+    assert len(seen) == 3 and [r["epoch"] for r in read_jsonl(tmp_path / "b" / "m.jsonl")] == [1, 2]

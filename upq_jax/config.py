@@ -97,6 +97,9 @@ class PretrainConfig:
     """actor (and temperature) learning rate"""
     critic_lr: float = 3e-4
     """critic learning rate"""
+    log_std_min: float = -20.0
+    """floor of the actor's log std: -20 as rlkit's SAC, CORL and young-geng's JAX CQL (and
+    Off2OnRL's fine-tuning); the official CQL code's actor floors it at -5"""
     precision: Precision = "float16-activations"
     """matmul precision of the networks: float16-activations (float16 products and hidden
     layers, float32 accumulation, output layer, parameters and optimiser states: TF32's rounding
@@ -114,6 +117,9 @@ class PretrainConfig:
     into its epoch's row when the next epoch ends"""
     ckpt_every: int = 50
     """checkpoint after every k epochs and the last"""
+    q_limit: float = 2.0
+    """stop the run when an agent's mean Q on the data's actions leaves +- q_limit x max(1, max|r|)
+    / (1 - gamma), past the bound of any policy's return (its critic diverges); 0: never"""
     backend: Backend = DEFAULT_BACKEND
     """environment backend for evaluation"""
     seed: int = 0
@@ -228,6 +234,8 @@ _RULES = {
     "hidden": (lambda v: len(v) >= 1 and all(h >= 1 for h in v), "one or more layer widths >= 1"),
     "bc_steps": (lambda v: v >= 0, ">= 0"),
     "min_q_weight": (lambda v: v >= 0, ">= 0"),
+    "log_std_min": (lambda v: v < 2.0, "below 2 (the log std's ceiling)"),
+    "q_limit": (lambda v: v == 0 or v >= 1, "0 (no limit) or >= 1 (the bound's multiple)"),
     "betas": (lambda v: len(v) >= 1 and all(b >= 0 for b in v), "one or more values >= 0"),
     "init_online_fraction": (lambda v: 0 < v < 1, "in (0, 1)"),
     "gamma": (lambda v: 0 <= v < 1, "in [0, 1)"),
@@ -270,14 +278,15 @@ def to_dict(cfg) -> dict:
     return json.loads(json.dumps(dataclasses.asdict(cfg), default=str))
 
 
-UNHASHED = ("eval_on", "ckpt_every")
+UNHASHED = ("eval_on", "ckpt_every", "q_limit")
 """fields that change neither the learning nor any stored result's meaning: a stage resumes
 under a new value (the fingerprint ignores them)"""
 
-HASHED_UNLESS_AS_BEFORE = {"schedule": "sequential", "reset_each_epoch": False}
+HASHED_UNLESS_AS_BEFORE = {"schedule": "sequential", "reset_each_epoch": False, "log_std_min": -20.0}
 """fields added after stages existed -> the behaviour those stages had: hashed only where they
 differ from it, so a stage made before keeps its fingerprint (the schedule changes what a
-checkpoint holds, reset_each_epoch what a run collects)"""
+checkpoint holds, reset_each_epoch what a run collects, log_std_min what CQL's actor samples); a
+config.json without one of them had its value"""
 
 
 def fingerprint(*parts) -> str:

@@ -204,18 +204,19 @@ class MLP(nn.Module):
 class Actor(nn.Module):
     """Tanh-Gaussian policy head: ``obs [..., O] -> (mu [..., A], log_std [..., A])``.
 
-    log_std is clipped to [LOG_STD_MIN, LOG_STD_MAX]; actions are tanh of a Gaussian sample.
+    log_std is clipped to [log_std_min, LOG_STD_MAX]; actions are tanh of a Gaussian sample.
     """
 
     action_dim: int
     hidden: Sequence[int] = (256, 256)
     precision: Precision = "default"
+    log_std_min: float = LOG_STD_MIN
 
     @nn.compact
     def __call__(self, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
         out = MLP(self.hidden, 2 * self.action_dim, precision=self.precision)(obs)
         mu, log_std = jnp.split(out, 2, axis=-1)
-        return mu, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
+        return mu, jnp.clip(log_std, self.log_std_min, LOG_STD_MAX)
 
 
 class TwinCritic(nn.Module):
@@ -273,20 +274,25 @@ def validate_dims(owner: str, obs_dim: int, action_dim: int, hidden) -> tuple[in
 class AgentSpec:
     """Static description of one actor-critic agent (hashable; safe as a static jit argument).
     `precision` is the matmul precision of its networks (module docstring); the parameters are
-    the same in every precision."""
+    the same in every precision. `log_std_min` is the floor of the actor's log std (rlkit's SAC,
+    Off2OnRL's: -20; the official CQL code's actor: -5); the parameters are the same for any."""
 
     obs_dim: int
     action_dim: int
     hidden: tuple[int, ...] = (256, 256)
     precision: Precision = "default"
+    log_std_min: float = LOG_STD_MIN
 
     def __post_init__(self):
         object.__setattr__(self, "hidden", validate_dims("AgentSpec", self.obs_dim, self.action_dim, self.hidden))
         check_precision(self.precision)
+        if not self.log_std_min < LOG_STD_MAX:
+            raise ValueError(f"AgentSpec.log_std_min must be below the log std's ceiling {LOG_STD_MAX}, "
+                             f"got {self.log_std_min}")
 
     @property
     def actor(self) -> Actor:
-        return Actor(self.action_dim, self.hidden, self.precision)
+        return Actor(self.action_dim, self.hidden, self.precision, self.log_std_min)
 
     @property
     def critic(self) -> TwinCritic:

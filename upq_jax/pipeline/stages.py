@@ -59,7 +59,7 @@ def stage_pretrain(st: Stages, dataset: Dataset, info: DatasetInfo, log: Log = p
     if done:
         return ens_path
     env = make_env(st.task, cfg.backend)
-    spec = AgentSpec(env.obs_dim, env.action_dim, cfg.hidden, cfg.precision)
+    spec = AgentSpec(env.obs_dim, env.action_dim, cfg.hidden, cfg.precision, cfg.log_std_min)
     ccfg = cql.CQLConfig(spec, cfg.num_random, cfg.with_lagrange, cfg.deterministic_backup,
                          cfg.next_actions_at, cfg.bc_steps)
     hp = cql.CQLHParams.create(env.action_dim, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr,
@@ -75,6 +75,17 @@ def stage_pretrain(st: Stages, dataset: Dataset, info: DatasetInfo, log: Log = p
     log(f"[pretrain] {cfg.n_agents} CQL agents x {cfg.epochs} epochs x {cfg.steps_per_epoch} updates "
         f"on {info.n_transitions} transitions ({jax.default_backend()}); evaluation every {cfg.eval_every} "
         f"epochs on the " + ("host CPU, beside training" if site == "host" else "training device"))
+
+    bound = pretrain.q_bound(dataset.transitions.reward, float(hp.gamma), cfg.q_limit)
+
+    def diverging(m):
+        i = pretrain.diverging_agent(m["q_data"], bound)
+        if i is None:
+            return None
+        return (f"agent {i}'s mean Q on the data's actions reached {float(m['q_data'][i]):.4g}, past +-{bound:.4g} "
+                f"({cfg.q_limit:g} x max(1, max|r|) / (1 - gamma))",
+                "its critic diverges: another --pretrain.seed or --pretrain.min-q-weight may train "
+                "(--pretrain.q-limit 0: no limit)")
 
     def eval_row(returns):
         agent_ret, ens_ret = (np.asarray(x) for x in returns)
@@ -112,6 +123,7 @@ def stage_pretrain(st: Stages, dataset: Dataset, info: DatasetInfo, log: Log = p
         eval_fn=evaluate, eval_every=cfg.eval_every, deferred_eval=True, checkpointer=ckpt,
         ckpt_every=cfg.ckpt_every, metrics_path=d / "metrics.jsonl", progress=st.progress,
         postfix=lambda rows: _latest(rows, ("critic_loss", "return_ensemble"), "{:.1f}"), on_row=tracker.on_row,
+        check=diverging,
     )
     with host_worker(site) as worker, tracker:
         states, rows = runner.run(loop, states, resume=True)

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from upq_jax import pytree
 from upq_jax.agents import cql
@@ -51,6 +52,22 @@ def make_epoch_fn(steps: int, batch_size: int, mesh=None, unroll: int | None = N
     return jax.jit(fn)
 
 
+def q_bound(rewards, gamma: float, limit: float) -> float:
+    """``limit x max(1, max|r|) / (1 - gamma)``: no policy's discounted return on rewards bounded
+    by max|r| is larger in magnitude than max|r| / (1 - gamma), so neither is a consistent Q's
+    mean on the data (the floor of 1 keeps the bound clear of a fresh critic's outputs on
+    near-zero rewards); inf when `limit` is 0 (no bound)."""
+    if limit == 0:
+        return float("inf")
+    return limit * max(1.0, float(np.max(np.abs(np.asarray(rewards))))) / (1.0 - float(gamma))
+
+
+def diverging_agent(q_data, bound: float) -> int | None:
+    """The first agent whose mean Q on the data ``q_data [N]`` is beyond +-`bound`, else None."""
+    beyond = np.flatnonzero(np.abs(np.asarray(q_data, dtype=np.float64)) > bound)
+    return int(beyond[0]) if beyond.size else None
+
+
 @functools.lru_cache(maxsize=32)
 def make_eval_fn(env, spec: AgentSpec, num_episodes: int):
     """jitted ``(actor [N, ...], key) -> (agent returns [N, E], ensemble returns [E])``.
@@ -79,7 +96,9 @@ def make_eval_fn(env, spec: AgentSpec, num_episodes: int):
 
 
 def save_ensemble(path: str | Path, states: cql.CQLState, meta: dict) -> Path:
-    """Write the N agents' actor, critic, target critic and temperature (stacked) to one file."""
+    """Write the N agents' actor, critic, target critic and temperature (stacked) to one file;
+    its metadata keeps the floor of the log std they were trained with (`log_std_min`; the
+    fine-tuning's actor has its own, `load_ensemble`'s spec the default)."""
     spec = states.config.spec
     params = {
         "actor": states.actor,
@@ -88,7 +107,8 @@ def save_ensemble(path: str | Path, states: cql.CQLState, meta: dict) -> Path:
         "log_alpha": states.log_alpha,
     }
     meta = {**meta, "obs_dim": spec.obs_dim, "action_dim": spec.action_dim,
-            "hidden": list(spec.hidden), "n_members": int(states.log_alpha.shape[0])}
+            "hidden": list(spec.hidden), "n_members": int(states.log_alpha.shape[0]),
+            "log_std_min": spec.log_std_min}
     return save_params(path, params, meta)
 
 

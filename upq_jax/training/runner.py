@@ -1,11 +1,11 @@
 """The host-side epoch loop shared by pretraining and fine-tuning.
 
 Each epoch is one call of a jitted function (inside: one `lax.scan`); between epochs this loop
-checks for non-finite metrics, evaluates, appends a metrics row (JSON lines, rewritten
-atomically), checkpoints, and shows progress with an ETA. Ctrl-C checkpoints the last finished
-epoch and stops (`Interrupted`). Resuming restores the latest checkpoint and continues;
-per-epoch keys are derived from the epoch index, so a resumed run ends with the same
-parameters as an uninterrupted one.
+checks for non-finite (or, with `EpochLoop.check`, diverging) metrics, evaluates, appends a
+metrics row (JSON lines, rewritten atomically), checkpoints, and shows progress with an ETA.
+Ctrl-C checkpoints the last finished epoch and stops (`Interrupted`). Resuming restores the
+latest checkpoint and continues; per-epoch keys are derived from the epoch index, so a resumed
+run ends with the same parameters as an uninterrupted one.
 
 An epoch may also evaluate the state it starts from (fine-tuning plays those episodes during
 its collection): it returns them under ``metrics["prior_eval"]``, and they are merged into
@@ -57,6 +57,10 @@ class EpochLoop:
     metrics_path: Path | None = None
     postfix: Callable[[list[dict[str, Any]]], dict[str, Any]] | None = None
     """rows so far -> progress-bar fields"""
+    check: Callable[[dict[str, Any]], tuple[str, str] | None] | None = None
+    """an epoch's (finite) metrics -> None, or (what diverges, what to do about it), which stops
+    the run as a non-finite metric does: "<name>: <what> in epoch .. (update steps ..); last
+    checkpoint: ..; <what to do>" """
     progress: bool = True
     on_row: Callable[[dict[str, Any]], None] | None = None
     """called once with each row when it is complete and written: at once, or with deferred
@@ -147,11 +151,12 @@ def run(loop: EpochLoop, state, resume: bool = False):
             state, metrics = loop.epoch_fn(state, epoch)
             prior = metrics.pop("prior_eval", None)
             bad = _first_nonfinite(metrics if isinstance(prior, Future) else {**metrics, **(prior or {})})
+            bad = (f"non-finite {bad}", "") if bad is not None else loop.check(metrics) if loop.check else None
             if bad is not None:
                 first, last = epoch * loop.steps_per_epoch + 1, (epoch + 1) * loop.steps_per_epoch
                 raise TrainingDiverged(
-                    f"{loop.name}: non-finite {bad} in epoch {epoch + 1} (update steps "
-                    f"{first}-{last}); last checkpoint: {last_ckpt}"
+                    f"{loop.name}: {bad[0]} in epoch {epoch + 1} (update steps "
+                    f"{first}-{last}); last checkpoint: {last_ckpt}" + (f"; {bad[1]}" if bad[1] else "")
                 )
             if isinstance(prior, Future):
                 settle(block=True)  # at most one evaluation runs behind the epochs
