@@ -6,10 +6,10 @@
     python experiments/cql_settings.py OUT.json --from tf32=RESULTS_DIR f16=RESULTS_DIR ...
 
 The first form runs each variant as ``python -m upq_jax pretrain --task T --preset P (paper)
---pretrain.epochs E --out <work>/<name> --no-progress ARGS``, all at once on the machine (each
-process with its share of the accelerator's memory; a pretraining's epochs are a few hundred
-milliseconds, so four of them share one GPU without waiting long), and keeps going when one stops
-(a diverging critic stops its run: `--pretrain.q-limit`). The second form summarises results
+--pretrain.epochs E --out <work>/<name> --no-progress ARGS``, all at once on the machine (the
+dataset made once before them; each process with its share of the accelerator's memory, which
+time-slices between them), and keeps going when one stops (a diverging critic stops its run:
+`--pretrain.q-limit`). The second form summarises results
 folders that exist already (finished or stopped). Either way OUT.json holds, per variant: its
 options, how it ended (the error line of a stopped run), the epochs it finished, each agent's
 mean Q on the data's actions every 10th epoch and at its last epoch, each agent's largest |Q|,
@@ -70,7 +70,11 @@ def summarise(folder: Path, dataset: Path | None = None) -> dict:
 
 
 def run_variants(task: str, preset: str, epochs: int, variants: dict[str, list[str]], work: Path) -> dict:
-    """Start every variant's pretraining at once, wait for all; {name: (returncode, last stderr line)}."""
+    """Start every variant's pretraining at once, wait for all; {name: (returncode, last stderr line)}.
+    The task's dataset is resolved (found or generated) once first, unless every variant names
+    its own (``--data.dataset``)."""
+    if not all("--data.dataset" in extra for extra in variants.values()):
+        subprocess.run([sys.executable, "-m", "upq_jax", "data", task], check=True)
     env = {**os.environ, "XLA_PYTHON_CLIENT_MEM_FRACTION": f"{MEMORY_FRACTION / len(variants):.3f}"}
     procs = {}
     for name, extra in variants.items():

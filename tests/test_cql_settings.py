@@ -61,3 +61,25 @@ def test_it_asks_for_variants_or_folders_and_refuses_a_taken_work_folder(tmp_pat
     (tmp_path / "w" / "a").mkdir(parents=True)
     with pytest.raises(SystemExit, match="exists; give a new --work folder"):
         settings.main([str(tmp_path / "r.json"), "--work", str(tmp_path / "w"), "--variant", "a="])
+
+
+def test_the_dataset_is_made_once_before_the_variants_unless_each_names_its_own(tmp_path, monkeypatch):
+    calls, started = [], []
+
+    class Proc:
+        def __init__(self, cmd, stdout, **kw):
+            started.append(cmd)
+            stdout.write("done\n")
+
+        def wait(self):
+            return 0
+
+    monkeypatch.setattr(settings.subprocess, "run", lambda cmd, check: calls.append(cmd))
+    monkeypatch.setattr(settings.subprocess, "Popen", Proc)
+    ended = settings.run_variants("hopper-medium", "test", 2, {"a": [], "b": ["--pretrain.seed", "1"]}, tmp_path)
+    assert [c[1:] for c in calls] == [["-m", "upq_jax", "data", "hopper-medium"]] and len(started) == 2
+    assert ended["b"]["returncode"] == 0 and ended["b"]["last_line"] == "done"
+    assert ended["b"]["command"][-2:] == ["--pretrain.seed", "1"]
+    calls.clear()
+    settings.run_variants("hopper-medium", "test", 2, {"c": ["--data.dataset", "x.hdf5"]}, tmp_path)
+    assert calls == []
