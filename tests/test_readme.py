@@ -13,3 +13,8 @@ def test_readme_api_example_runs(capsys):
     code = re.search(r"```python\n(.*?)```", section, re.S).group(1)
     exec(compile(code, "README.md", "exec"), {})
     assert capsys.readouterr().out.strip() == "(4,)"
+
+
+def test_readme_stays_a_short_page():
+    size = len((Path(__file__).parents[1] / "README.md").read_bytes())
+    assert size <= 12_000, f"README.md is {size} bytes; keep it under 12,000 (details belong in docs/)"
