@@ -1,4 +1,4 @@
-"""The README's API example runs as written."""
+"""The README: its API example runs as written, and the page stays short."""
 
 import re
 from pathlib import Path
