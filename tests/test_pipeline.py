@@ -7,6 +7,7 @@ import shutil
 import subprocess
 import sys
 
+import h5py
 import jax
 import mujoco
 import numpy as np
@@ -622,8 +623,6 @@ def test_pretraining_stops_when_an_agents_q_leaves_the_reward_bound(tmp_path, ho
 
 
 def _rewards(path):
-    import h5py
-
     with h5py.File(path) as f:
         return np.asarray(f["rewards"])
 
