@@ -34,7 +34,8 @@ import numpy as np
 from upq_jax.agents.cql import CQLHParams
 from upq_jax.bench import record_header
 from upq_jax.checkpoint import read_jsonl, write_json
-from upq_jax.training.pretrain import q_bound
+from upq_jax.config import PretrainConfig
+from upq_jax.training.pretrain import diverging_agent, q_bound
 
 MEMORY_FRACTION = 0.9
 
@@ -63,9 +64,10 @@ def summarise(folder: Path, dataset: Path | None = None) -> dict:
             with h5py.File(data) as f:
                 rewards = np.asarray(f["rewards"])
             # the bound at the default limit where the run had none (older folders, --pretrain.q-limit 0)
-            out["q_bound"] = q_bound(rewards, float(CQLHParams.create(1).gamma), pre.get("q_limit") or 2.0)
+            limit = pre.get("q_limit") or PretrainConfig().q_limit
+            out["q_bound"] = q_bound(rewards, float(CQLHParams.create(1).gamma), limit)
             out["first_epoch_past_bound"] = next(
-                (r["epoch"] for r in rows if np.abs(np.asarray(r["q_data"])).max() > out["q_bound"]), None)
+                (r["epoch"] for r in rows if diverging_agent(r["q_data"], out["q_bound"]) is not None), None)
     return out
 
 

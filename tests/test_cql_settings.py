@@ -9,13 +9,10 @@ import pytest
 from cli_runs import run, write_random_hopper
 from scripts import load_script
 
+from upq_jax.checkpoint import read_jsonl
 from upq_jax.training.pretrain import q_bound
 
 settings = load_script("experiments/cql_settings.py", "cql_settings")
-
-
-def _rows(folder):
-    return [json.loads(x) for x in (folder / "pretrain" / "metrics.jsonl").read_text().splitlines()]
 
 
 def test_existing_folders_are_summarised_per_agent_with_the_bound_of_their_data(tmp_path, capsys):
@@ -28,7 +25,7 @@ def test_existing_folders_are_summarised_per_agent_with_the_bound_of_their_data(
     assert settings.main([str(out), "--task", "hopper-medium", "--from", f"a={folder}", "--ran-on", "here"]) == 0
     rec = json.loads(out.read_text())
     assert rec["bench"] == "cql_settings" and rec["summarised_from_folders"] and rec["ran_on"] == "here"
-    v, rows = rec["variants"]["a"], _rows(folder)
+    v, rows = rec["variants"]["a"], read_jsonl(folder / "pretrain" / "metrics.jsonl")
     assert v["epochs_done"] == rows[-1]["epoch"] == 2
     q = np.array([r["q_data"] for r in rows])
     np.testing.assert_allclose(v["q_data_absmax"], np.abs(q).max(axis=0))
