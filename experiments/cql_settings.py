@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import shlex
 import subprocess
 import sys
@@ -32,12 +31,10 @@ import h5py
 import numpy as np
 
 from upq_jax.agents.cql import CQLHParams
-from upq_jax.bench import record_header
+from upq_jax.bench import record_header, share_accelerator
 from upq_jax.checkpoint import read_jsonl, write_json
 from upq_jax.config import PretrainConfig
 from upq_jax.training.pretrain import diverging_agent, q_bound
-
-MEMORY_FRACTION = 0.9
 
 
 def summarise(folder: Path, dataset: Path | None = None) -> dict:
@@ -77,7 +74,7 @@ def run_variants(task: str, preset: str, epochs: int, variants: dict[str, list[s
     its own (``--data.dataset``)."""
     if not all("--data.dataset" in extra for extra in variants.values()):
         subprocess.run([sys.executable, "-m", "upq_jax", "data", task], check=True)
-    env = {**os.environ, "XLA_PYTHON_CLIENT_MEM_FRACTION": f"{MEMORY_FRACTION / len(variants):.3f}"}
+    env = share_accelerator(len(variants))
     procs = {}
     for name, extra in variants.items():
         out = work / name

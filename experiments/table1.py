@@ -79,6 +79,7 @@ from pathlib import Path
 import numpy as np
 
 from upq_jax import config as C
+from upq_jax.bench import share_accelerator
 from upq_jax.checkpoint import read_jsonl, write_atomic, write_json
 from upq_jax.envs import TASKS, normalized_score
 from upq_jax.paper import METHODS, method_name, paper_value
@@ -368,11 +369,6 @@ def take_up(folder: Path, run_dir: Path, preset: str, extra: list[str], ensemble
     return options
 
 
-MEMORY_FRACTION = 0.9
-"""the accelerator memory the concurrent runs of --jobs N share: each takes MEMORY_FRACTION / N
-(``XLA_PYTHON_CLIENT_MEM_FRACTION``, unless it is set already)"""
-
-
 def run_missing(tasks: list[str], results: Path, work: Path, ensembles: Path | None, preset: str, seeds: int,
                 betas: tuple[float, ...], extra: list[str], jobs: int = 1) -> list[str]:
     """Run each task unfinished in `results` through the CLI in ``work/<task>``, one process each,
@@ -408,7 +404,7 @@ def _run_task(task: str, results: Path, work: Path, ensembles: Path | None, pres
             cmd += options
             env = {**os.environ, ENV_VAR: str(ensembles)}
         if jobs > 1:
-            env = {"XLA_PYTHON_CLIENT_MEM_FRACTION": f"{MEMORY_FRACTION / jobs:.2f}", **(env or os.environ)}
+            env = share_accelerator(jobs, env)
         log = work / f"{task}.log" if jobs > 1 else None
         print("[table1] " + " ".join(cmd[1:]) + (f" (output: {log})" if log else ""), file=sys.stderr)
         if _call(cmd, env, log) != 0:

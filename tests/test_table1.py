@@ -281,7 +281,7 @@ def test_jobs_run_tasks_at_once_each_with_its_memory_share_and_log(results, monk
     monkeypatch.delenv("XLA_PYTHON_CLIENT_MEM_FRACTION", raising=False)
     failed = table1.run_missing(["walker2d-medium", "hopper-medium"], root, work, None, "paper", 3, BETAS, [],
                                 jobs=2)
-    assert failed == ["walker2d-medium"] and sorted(calls) == [("hopper-medium", "0.45"), ("walker2d-medium", "0.45")]
+    assert failed == ["walker2d-medium"] and sorted(calls) == [("hopper-medium", "0.450"), ("walker2d-medium", "0.450")]
     assert (root / "hopper-medium" / "finetune" / "done.json").exists() and not (root / "walker2d-medium").exists()
     assert (work / "hopper-medium.log").read_text() == "the run's output\n"
     with pytest.raises(SystemExit) as e:

@@ -11,7 +11,14 @@ import importlib.util
 
 import jax
 
-from upq_jax.bench.common import device_info, random_batch, random_dataset, record_header, time_fn
+from upq_jax.bench.common import (
+    device_info,
+    random_batch,
+    random_dataset,
+    record_header,
+    share_accelerator,
+    time_fn,
+)
 from upq_jax.bench.data import bench_generate
 from upq_jax.bench.env import bench_envs
 from upq_jax.bench.training import bench_finetune, bench_pretrain, bench_update, finetune_inputs, time_beside_host_eval
@@ -28,6 +35,7 @@ __all__ = [
     "random_dataset",
     "record_header",
     "run",
+    "share_accelerator",
     "time_beside_host_eval",
     "time_fn",
 ]

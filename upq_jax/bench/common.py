@@ -1,5 +1,6 @@
 """What every benchmark shares: the device record, a record's header, a median timer, synthetic
-batches and datasets (speed does not depend on the values)."""
+batches and datasets (speed does not depend on the values), the environment of processes that
+share one accelerator."""
 
 from __future__ import annotations
 
@@ -7,7 +8,7 @@ import datetime
 import os
 import platform
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 
 import jax
 import jax.numpy as jnp
@@ -68,3 +69,13 @@ def random_dataset(key: jax.Array, obs_dim: int, action_dim: int, size: int):
     return Dataset(random_batch(key, AgentSpec(obs_dim, action_dim), size))
 
 
+MEMORY_FRACTION = 0.9
+"""the share of one accelerator's memory that processes started side by side split between them"""
+
+
+def share_accelerator(processes: int, env: Mapping[str, str] | None = None) -> dict[str, str]:
+    """`env` (default ``os.environ``) for one of `processes` processes run side by side on one
+    accelerator: each may take ``MEMORY_FRACTION / processes`` of its memory
+    (``XLA_PYTHON_CLIENT_MEM_FRACTION``), unless `env` sets that already."""
+    share = {"XLA_PYTHON_CLIENT_MEM_FRACTION": f"{MEMORY_FRACTION / processes:.3f}"}
+    return {**share, **(os.environ if env is None else env)}
