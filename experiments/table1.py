@@ -212,6 +212,15 @@ def pretraining_note(task: str, agents: np.ndarray) -> str:
             + (f"\n[paper {paper:.0f}]" if paper is not None else "") + "\nfine-tuning not run yet")
 
 
+def task_settings_note(preset: str) -> list[str]:
+    """The preset's departures for single tasks (`config.TASK_SETTINGS`), as lines of table1.md."""
+    own = [f"{task}: " + ", ".join(f"{section}.{k}={v}" for section, fields in sections.items()
+                                   for k, v in fields.items())
+           for (name, task), sections in C.TASK_SETTINGS.items() if name == preset]
+    return ["", f"The {preset} preset's own settings for one task (`upq_jax.config.TASK_SETTINGS`, which gives "
+            "the reasons): " + "; ".join(own) + "."] if own else []
+
+
 def _rliable():
     """rliable's (library, metrics), with a one-line hint where the stats extra is missing."""
     try:
@@ -266,7 +275,7 @@ def _num(x, digits: int = 1) -> str:
     return "-" if x is None else f"{x:.{digits}f}"
 
 
-def to_markdown(rows: list[dict], agg: dict) -> str:
+def to_markdown(rows: list[dict], agg: dict, preset: str = "paper") -> str:
     by = {(r["task"], r["method"]): r for r in rows}
     tasks = list(dict.fromkeys(r["task"] for r in rows))
     old_task = lambda t: any(_is_superseded(r) for r in rows if r["task"] == t)  # noqa: E731
@@ -289,7 +298,7 @@ def to_markdown(rows: list[dict], agg: dict) -> str:
               + (f" ({', '.join(same)})." if same else "."), "",
               "(superseded): made on a dataset of an older recipe, with CQL's older estimator, or fine-tuned with "
               "episodes running on across epochs (the protocol column below says which cells and why); kept until "
-              "the task is made again, and left out of the aggregate.",
+              "the task is made again, and left out of the aggregate.", *task_settings_note(preset),
               "", "## Every cell", "",
               f"last {LAST_EVALS}: each seed's mean of its last {LAST_EVALS} evaluations, averaged over seeds; "
               "normalised: "
@@ -359,7 +368,8 @@ def take_up(folder: Path, run_dir: Path, preset: str, extra: list[str], ensemble
     own = (run_dir / "pretrain").exists() and not (run_dir / "pretrain" / "restored.json").exists()
     if own or any(x.startswith("--pretrain.") for x in extra):  # (a restored one resumes with the same options)
         return None
-    differ = pretraining_differences(json.loads((folder / "config.json").read_text()), C.preset(preset)[1])
+    cfg = json.loads((folder / "config.json").read_text())
+    differ = pretraining_differences(cfg, C.preset(preset, cfg.get("task"))[1])
     changed = {f"pretrain.{k}": there for k, (there, _) in differ.items()}
     if not same_protocol(changed):
         return None
@@ -438,7 +448,8 @@ def write_outputs(results: Path, out: Path, preset: str, reps: int, seed: int) -
     agg["superseded_tasks"] = [t for t in TASKS if t in old]
     agg["comparable_tasks"] = [r["task"] for r in rows if r["method"] == "Off2OnRL" and r["task"] in agg["tasks"]
                                and r["comparable"]]
-    written = [write_atomic(out / "table1.csv", to_csv(rows)), write_atomic(out / "table1.md", to_markdown(rows, agg)),
+    written = [write_atomic(out / "table1.csv", to_csv(rows)),
+               write_atomic(out / "table1.md", to_markdown(rows, agg, preset)),
                write_json(out / "aggregate.json", agg)]
     fig = plot_figure2(panels, out / "figure2.png", labels={t: f"{t} (superseded)" for t in old if t in panels})
     return {"rows": rows, "aggregate": agg, "figure": fig, "wrote": [str(p) for p in written + [out / "figure2.png"]]}

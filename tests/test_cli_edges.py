@@ -170,3 +170,31 @@ def test_the_paper_preset_on_a_cpu_says_how_long_it_takes(tmp_path):
     (tmp_path / "res" / "pretrain").mkdir(parents=True)
     (tmp_path / "res" / "pretrain" / "done.json").write_text("{}")
     assert cli.cpu_notice(st) is None  # pretrained already: nothing long left to announce
+
+
+def test_a_tasks_own_preset_settings_are_its_defaults_and_an_option_overrides_them(tmp_path, monkeypatch):
+    from upq_jax import pipeline as P
+    from upq_jax.pipeline.report import overrides
+
+    assert C.preset("paper", "walker2d-medium-replay")[1].seed == 1  # config.TASK_SETTINGS
+    assert C.preset("paper", "walker2d-medium")[1].seed == 0 and C.preset("paper")[1].seed == 0
+    assert C.preset("quick", "walker2d-medium-replay")[1].seed == 0  # the paper preset's departure only
+    assert C.preset("paper", "walker2d-medium-replay")[1:] != C.preset("paper")[1:]
+    assert C.preset("paper", "walker2d-medium-replay")[2] == C.preset("paper")[2]
+    seen = []
+    monkeypatch.setattr(P, "run_all", lambda st, **kw: seen.append(st.pretrain.seed))
+    monkeypatch.setattr(P, "check_data", lambda st: None)
+    monkeypatch.setattr(cli, "cpu_notice", lambda st: None)
+    out = ["--out", str(tmp_path / "o")]
+    for argv, seed in ((["--task", "walker2d_medium_replay-v2"], 1), (["--task=walker2d-medium-replay"], 1),
+                       (["--task", "walker2d-medium-replay", "--pretrain.seed", "3"], 3),
+                       (["--task", "walker2d-medium"], 0),
+                       (["--task", "walker2d-medium-replay", "--preset", "quick"], 0)):
+        assert cli.main(["pretrain", *argv, *out]) == 0, argv
+        assert seen.pop() == seed, argv
+    assert cli.main(["pretrain", "--task", "walker2d-nothing", *out]) == 2  # a bad task still fails as before
+    folder = tmp_path / "published"
+    folder.mkdir()
+    for seed, changed in ((1, {}), (0, {"pretrain.seed": 0})):  # a folder's settings against its task's preset
+        (folder / "config.json").write_text(f'{{"task": "walker2d-medium-replay", "pretrain": {{"seed": {seed}}}}}')
+        assert overrides(folder, "paper") == changed

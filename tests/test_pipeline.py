@@ -462,7 +462,7 @@ def test_summary_of_a_folder_with_pretraining_only(tmp_path):
     from upq_jax import config as C
     from upq_jax import pipeline as P_
 
-    data, pre, fine = C.preset("paper")
+    data, pre, fine = C.preset("paper", "walker2d-medium-replay")  # its own pretraining seed (TASK_SETTINGS)
     out = tmp_path / "walker2d-medium-replay" / "paper"
     (out / "pretrain").mkdir(parents=True)
     (out / "pretrain" / "done.json").write_text(json.dumps(

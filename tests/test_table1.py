@@ -77,6 +77,22 @@ def test_a_published_pretraining_at_the_presets_settings_is_taken_up(monkeypatch
     assert cmd[-2:] == ["--pretrained-from", str(root / "hopper-medium")]
 
 
+def test_a_published_pretraining_at_its_tasks_own_preset_settings_is_taken_up(monkeypatch, tmp_path):
+    from upq_jax import config as C
+
+    task, root, ens = "walker2d-medium-replay", tmp_path / "results", tmp_path / "ens"
+    own = json.loads(json.dumps(C.to_dict(C.preset("paper", task)[1])))  # pretrain.seed 1 (config.TASK_SETTINGS)
+    calls = []
+    monkeypatch.setattr(table1.subprocess, "call", lambda cmd, env=None: calls.append(cmd) or 1)
+    for seed, taken in ((1, ["--pretrained-from", str(root / task)]), (0, None)):
+        fake_folder(root / task, task, np.zeros((0, 4, N_EVALS)), np.ones(4),
+                    config={"pretrain": {**own, "seed": seed}})
+        _write(root / task / "pretrain" / "ensemble.json", {"file": f"{task}.msgpack", "sha256": "s"})
+        calls.clear()
+        table1.run_missing([task], root, tmp_path / "work", ens, "paper", 4, BETAS, [])
+        assert (calls[0][-2:] == taken) if taken else ("--pretrained-from" not in calls[0]), seed
+
+
 def fake_folder(folder, task, returns, agents, tidy=False, config=None, source="d4rl"):
     """A results folder as the pipeline writes it; returns [seeds, betas, evals] -> the runs' evaluations."""
     runs = [{"beta": b, "seed": s} for s in range(returns.shape[0]) for b in BETAS]
@@ -331,6 +347,9 @@ def test_fine_tuning_whose_episodes_ran_on_across_epochs_is_superseded_where_tha
     assert all(by[("hopper-medium", method_name(b))] == "superseded: " + why[0] for b in BETAS)
     md = table1.to_markdown(rows, {"tasks": [], "superseded_tasks": ["hopper-medium"]})
     assert "| hopper-medium (superseded) |" in md and "| hopper-medium-replay |" in md
+    assert "own settings for one task (`upq_jax.config.TASK_SETTINGS`" in md
+    assert "walker2d-medium-replay: pretrain.seed=1" in md
+    assert "TASK_SETTINGS" not in table1.to_markdown(rows, {"tasks": [], "superseded_tasks": []}, "quick")
 
 
 def test_without_rliable_it_stops_before_running_anything(monkeypatch, tmp_path, capsys):

@@ -17,6 +17,7 @@ from typing import Literal
 import tyro
 
 from upq_jax import config as C
+from upq_jax.envs.registry import parse_task
 from upq_jax.version import __version__
 
 COMMANDS = {
@@ -64,13 +65,27 @@ class RunArgs:
     finetune: C.FinetuneConfig = dataclasses.field(default_factory=C.FinetuneConfig)
 
 
-def _preset_from_argv(argv: list[str]) -> str:
+def _from_argv(argv: list[str], option: str, default: str | None) -> str | None:
+    """The value of ``--option V`` or ``--option=V`` in argv (the last one), else `default`."""
+    value = default
     for i, a in enumerate(argv):
-        if a == "--preset" and i + 1 < len(argv):
-            return argv[i + 1]
-        if a.startswith("--preset="):
-            return a.split("=", 1)[1]
-    return "paper"
+        if a == option and i + 1 < len(argv):
+            value = argv[i + 1]
+        elif a.startswith(option + "="):
+            value = a.split("=", 1)[1]
+    return value
+
+
+def _preset_from_argv(argv: list[str]) -> tuple[str, str | None]:
+    """(preset, its task as "env-kind") of argv, so that the defaults are that task's
+    (`config.TASK_SETTINGS`); the task None where argv names none or an invalid one (tyro and
+    the pipeline report that)."""
+    name, task = _from_argv(argv, "--preset", "paper"), _from_argv(argv, "--task", None)
+    try:
+        env, kind = parse_task(task) if task is not None else (None, None)
+    except ValueError:
+        env = kind = None
+    return name, (f"{env}-{kind}" if kind is not None else None)
 
 
 def _check_device(kind: str) -> None:
@@ -85,9 +100,8 @@ def _check_device(kind: str) -> None:
 
 def _pipeline(cmd: str, argv: list[str]) -> int:
     from upq_jax import pipeline as P
-    from upq_jax.envs import parse_task
 
-    data, pre, fine = C.preset(_preset_from_argv(argv))
+    data, pre, fine = C.preset(*_preset_from_argv(argv))
     default = RunArgs(data=data, pretrain=pre, finetune=fine)
     args = tyro.cli(RunArgs, args=argv, default=default, prog=f"python -m upq_jax {cmd}",
                     description=COMMANDS[cmd])

@@ -35,13 +35,13 @@ def same_protocol(changed: dict[str, object]) -> bool:
 
 
 def overrides(out: Path, preset: str) -> dict[str, object]:
-    """Settings in ``out/config.json`` that differ from the preset's defaults ("stage.field": value)."""
+    """Settings in ``out/config.json`` that differ from the preset's defaults for its task ("stage.field": value)."""
     cfg_path = out / "config.json"
     if not cfg_path.exists() or preset not in C.PRESETS:
         return {}
     have = json.loads(cfg_path.read_text())
     diff = {}
-    for section, default in zip(("data", "pretrain", "finetune"), C.preset(preset), strict=True):
+    for section, default in zip(("data", "pretrain", "finetune"), C.preset(preset, have.get("task")), strict=True):
         for key, value in C.to_dict(default).items():
             got = have.get(section, {}).get(key, value)
             if got != value and key not in _NOT_TRAINING:
