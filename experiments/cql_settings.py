@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import re
 import shlex
 import subprocess
 import sys
@@ -35,6 +36,9 @@ from upq_jax.bench import record_header, share_accelerator
 from upq_jax.checkpoint import read_jsonl, write_json
 from upq_jax.config import PretrainConfig
 from upq_jax.training.pretrain import diverging_agent, q_bound
+
+STOPPED = re.compile(r" in epoch (\d+) \(update steps \d+-\d+\)")
+"""the epoch in the error line of a run the pretraining stopped (its metrics end before it)"""
 
 
 def summarise(folder: Path, dataset: Path | None = None) -> dict:
@@ -69,7 +73,8 @@ def summarise(folder: Path, dataset: Path | None = None) -> dict:
 
 
 def run_variants(task: str, preset: str, epochs: int, variants: dict[str, list[str]], work: Path) -> dict:
-    """Start every variant's pretraining at once, wait for all; {name: (returncode, last stderr line)}.
+    """Start every variant's pretraining at once, wait for all; {name: {command, returncode, last
+    output line, stopped_in_epoch (a stopped run's, else None)}}.
     The task's dataset is resolved (found or generated) once first, unless every variant names
     its own (``--data.dataset``)."""
     if not all("--data.dataset" in extra for extra in variants.values()):
@@ -89,7 +94,10 @@ def run_variants(task: str, preset: str, epochs: int, variants: dict[str, list[s
         rc = proc.wait()
         log.close()
         lines = (work / f"{name}.log").read_text().strip().splitlines()
-        ended[name] = {"command": cmd[1:], "returncode": rc, "last_line": lines[-1] if lines else ""}
+        last = lines[-1] if lines else ""
+        stop = STOPPED.search(last)  # a stopped run's error line (runner.TrainingDiverged) names the epoch
+        ended[name] = {"command": cmd[1:], "returncode": rc, "last_line": last,
+                       "stopped_in_epoch": int(stop.group(1)) if stop else None}
         print(f"[cql_settings] {name}: exit {rc}: {ended[name]['last_line']}", flush=True)
     return ended
 
@@ -128,7 +136,8 @@ def main(argv=None) -> int:
     write_json(a.out, record)
     for k, v in record["variants"].items():
         print(f"{k}: {v['epochs_done']} epochs, max |Q| per agent {[round(x) for x in v['q_data_absmax']]}, "
-              f"past the bound at epoch {v.get('first_epoch_past_bound')}")
+              f"past the bound at epoch {v.get('first_epoch_past_bound')}"
+              + (f", stopped in epoch {v['stopped_in_epoch']}" if v.get("stopped_in_epoch") else ""))
     return 0
 
 

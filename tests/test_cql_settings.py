@@ -66,7 +66,8 @@ def test_the_dataset_is_made_once_before_the_variants_unless_each_names_its_own(
     class Proc:
         def __init__(self, cmd, stdout, **kw):
             started.append(cmd)
-            stdout.write("done\n")
+            stdout.write("done\n" if not cmd[cmd.index("--out") + 1].endswith("a") else  # a stopped run's line
+                         "error: pretrain: agent 2's mean Q ... in epoch 87 (update steps 86001-87000); last ...\n")
 
         def wait(self):
             return 0
@@ -76,6 +77,7 @@ def test_the_dataset_is_made_once_before_the_variants_unless_each_names_its_own(
     ended = settings.run_variants("hopper-medium", "test", 2, {"a": [], "b": ["--pretrain.seed", "1"]}, tmp_path)
     assert [c[1:] for c in calls] == [["-m", "upq_jax", "data", "hopper-medium"]] and len(started) == 2
     assert ended["b"]["returncode"] == 0 and ended["b"]["last_line"] == "done"
+    assert ended["a"]["stopped_in_epoch"] == 87 and ended["b"]["stopped_in_epoch"] is None
     assert ended["b"]["command"][-2:] == ["--pretrain.seed", "1"]
     calls.clear()
     settings.run_variants("hopper-medium", "test", 2, {"c": ["--data.dataset", "x.hdf5"]}, tmp_path)
