@@ -38,7 +38,7 @@ from upq_jax.config import PretrainConfig
 from upq_jax.training.pretrain import diverging_agent, q_bound
 
 STOPPED = re.compile(r" in epoch (\d+) \(update steps \d+-\d+\)")
-"""the epoch in the error line of a run the pretraining stopped (its metrics end before it)"""
+"""the epoch in the error line of a run the pretraining stopped (a diverging Q or a non-finite metric)"""
 
 
 def summarise(folder: Path, dataset: Path | None = None) -> dict:

@@ -321,4 +321,9 @@ def test_a_check_message_stops_the_run_like_a_non_finite_metric(tmp_path):
     loop.check = lambda m: seen.append(float(m["loss"])) or ((f"loss {seen[-1]:.3g}", "") if len(seen) == 3 else None)
     with pytest.raises(runner.TrainingDiverged, match=r"loss \S+ in epoch 3 \(update steps 21-30\); .*ckpt/2$"):
         runner.run(loop, _init())
-    assert len(seen) == 3 and [r["epoch"] for r in read_jsonl(tmp_path / "b" / "m.jsonl")] == [1, 2]
+    rows = read_jsonl(tmp_path / "b" / "m.jsonl")
+    assert len(seen) == 3 and [r["epoch"] for r in rows] == [1, 2, 3]  # the stopping epoch's metrics are kept
+    assert rows[-1]["stopped"] == f"loss {seen[-1]:.3g}" and rows[-1]["loss"] == pytest.approx(seen[-1])
+    assert all("stopped" not in r for r in rows[:-1])
+    _, resumed = runner.run(dataclasses.replace(loop, check=None), _init(), resume=True)
+    assert [r["epoch"] for r in resumed] == [1, 2, 3, 4] and all("stopped" not in r for r in resumed)

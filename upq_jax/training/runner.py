@@ -60,7 +60,8 @@ class EpochLoop:
     check: Callable[[dict[str, Any]], tuple[str, str] | None] | None = None
     """an epoch's (finite) metrics -> None, or (what diverges, what to do about it), which stops
     the run as a non-finite metric does: "<name>: <what> in epoch .. (update steps ..); last
-    checkpoint: ..; <what to do>" """
+    checkpoint: ..; <what to do>"; that epoch's metrics are the metrics file's last row, with
+    "stopped": <what> (and not passed to `on_row`)"""
     progress: bool = True
     on_row: Callable[[dict[str, Any]], None] | None = None
     """called once with each row when it is complete and written: at once, or with deferred
@@ -150,9 +151,16 @@ def run(loop: EpochLoop, state, resume: bool = False):
         for epoch in range(start, loop.n_epochs):
             state, metrics = loop.epoch_fn(state, epoch)
             prior = metrics.pop("prior_eval", None)
-            bad = _first_nonfinite(metrics if isinstance(prior, Future) else {**metrics, **(prior or {})})
-            bad = (f"non-finite {bad}", "") if bad is not None else loop.check(metrics) if loop.check else None
+            nonfinite = _first_nonfinite(metrics if isinstance(prior, Future) else {**metrics, **(prior or {})})
+            if nonfinite is not None:
+                bad = (f"non-finite {nonfinite}", "")
+            else:
+                bad = loop.check(metrics) if loop.check is not None else None
             if bad is not None:
+                if nonfinite is None:  # the metrics that stop the run: its last row (a resume drops it)
+                    rows.append({"epoch": epoch + 1, **_plain(metrics), "stopped": bad[0],
+                                 "wall_s": time.perf_counter() - t0})
+                    write()
                 first, last = epoch * loop.steps_per_epoch + 1, (epoch + 1) * loop.steps_per_epoch
                 raise TrainingDiverged(
                     f"{loop.name}: {bad[0]} in epoch {epoch + 1} (update steps "
