@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 import shlex
 import subprocess
 import sys
@@ -36,9 +35,7 @@ from upq_jax.bench import record_header, share_accelerator
 from upq_jax.checkpoint import read_jsonl, write_json
 from upq_jax.config import PretrainConfig
 from upq_jax.training.pretrain import diverging_agent, q_bound
-
-STOPPED = re.compile(r" in epoch (\d+) \(update steps \d+-\d+\)")
-"""the epoch in the error line of a run the pretraining stopped (a diverging Q or a non-finite metric)"""
+from upq_jax.training.runner import STOPPED_IN_EPOCH
 
 
 def summarise(folder: Path, dataset: Path | None = None) -> dict:
@@ -95,7 +92,7 @@ def run_variants(task: str, preset: str, epochs: int, variants: dict[str, list[s
         log.close()
         lines = (work / f"{name}.log").read_text().strip().splitlines()
         last = lines[-1] if lines else ""
-        stop = STOPPED.search(last)  # a stopped run's error line (runner.TrainingDiverged) names the epoch
+        stop = STOPPED_IN_EPOCH.search(last)  # a stopped run's error line names the epoch
         ended[name] = {"command": cmd[1:], "returncode": rc, "last_line": last,
                        "stopped_in_epoch": int(stop.group(1)) if stop else None}
         print(f"[cql_settings] {name}: exit {rc}: {ended[name]['last_line']}", flush=True)

@@ -319,8 +319,9 @@ def test_a_check_message_stops_the_run_like_a_non_finite_metric(tmp_path):
     loop = _toy_loop(tmp_path / "b", 4)
     seen = []
     loop.check = lambda m: seen.append(float(m["loss"])) or ((f"loss {seen[-1]:.3g}", "") if len(seen) == 3 else None)
-    with pytest.raises(runner.TrainingDiverged, match=r"loss \S+ in epoch 3 \(update steps 21-30\); .*ckpt/2$"):
+    with pytest.raises(runner.TrainingDiverged, match=r"loss \S+ in epoch 3 \(update steps 21-30\); .*ckpt/2$") as e:
         runner.run(loop, _init())
+    assert runner.STOPPED_IN_EPOCH.search(f"error: {e.value}").group(1) == "3"  # as cql_settings.py reads it
     rows = read_jsonl(tmp_path / "b" / "m.jsonl")
     assert len(seen) == 3 and [r["epoch"] for r in rows] == [1, 2, 3]  # the stopping epoch's metrics are kept
     assert rows[-1]["stopped"] == f"loss {seen[-1]:.3g}" and rows[-1]["loss"] == pytest.approx(seen[-1])

@@ -19,6 +19,7 @@ so a checkpoint never leaves a row without its evaluation. Rows reach `on_row` i
 from __future__ import annotations
 
 import dataclasses
+import re
 import time
 from collections.abc import Callable
 from concurrent.futures import Future
@@ -33,6 +34,10 @@ from upq_jax.checkpoint import Checkpointer, MetricsFile, read_jsonl
 
 class TrainingDiverged(RuntimeError):
     """A loss or metric became NaN/inf; the message names the step and the last checkpoint."""
+
+
+STOPPED_IN_EPOCH = re.compile(r" in epoch (\d+) \(update steps \d+-\d+\)")
+"""the epoch a `TrainingDiverged` message of `run` names (group 1), e.g. in a stopped run's output"""
 
 
 class Interrupted(RuntimeError):
