@@ -469,6 +469,8 @@ def main(argv=None) -> int:
                    help="where each finished task's float16 ensemble goes, by task name")
     p.add_argument("--out", type=Path, default=Path("experiments/results"))
     p.add_argument("--collect-only", action="store_true", help="tabulate existing results; run nothing")
+    p.add_argument("--run-only", action="store_true",
+                   help="run and publish the tasks; tabulate nothing (no rliable needed; --collect-only later)")
     p.add_argument("--jobs", type=int, default=1,
                    help="tasks run at once on this machine (each its share of the accelerator's memory; "
                         "output to <work>/<task>.log); default 1")
@@ -481,12 +483,18 @@ def main(argv=None) -> int:
         p.error(f"unknown tasks {', '.join(unknown)}; valid: {', '.join(TASKS)}")
     if a.jobs < 1:
         p.error(f"--jobs must be at least 1, got {a.jobs}")
-    try:  # before any task runs: tabulating needs it at the end
-        _rliable()
-    except ImportError as e:
-        p.error(f"the aggregate needs rliable: {e}")
+    if a.collect_only and a.run_only:
+        p.error("--collect-only and --run-only exclude each other (one tabulates only, the other runs only)")
+    if not a.run_only:
+        try:  # before any task runs: tabulating needs it at the end
+            _rliable()
+        except ImportError as e:
+            p.error(f"the aggregate needs rliable: {e} (or pass --run-only and tabulate later)")
     failed = [] if a.collect_only else run_missing(a.tasks, a.results, a.work, a.ensembles, a.preset, a.seeds,
                                                    tuple(a.betas), [x for x in a.extra if x != "--"], a.jobs)
+    if a.run_only:
+        print(json.dumps({"ran": a.tasks, "failed": failed}))
+        return 2 if failed else 0
     res = write_outputs(a.results, a.out, a.preset, a.reps, a.bootstrap_seed)
     print(json.dumps({"wrote": res["wrote"], "aggregate_tasks": res["aggregate"]["n_tasks"], "failed": failed}))
     return 2 if failed else 0
