@@ -3,6 +3,7 @@
     python experiments/table1.py                       # run what is missing, then tabulate
     python experiments/table1.py --tasks hopper-medium --seeds 4 -- --pretrain.ckpt-every 20
     python experiments/table1.py --collect-only        # tabulate existing results alone
+    python experiments/table1.py --run-only --tasks hopper-medium   # run and publish; tabulate later
     make table1 ARGS=--collect-only
 
 Running: each task of --tasks (default: the 12 of `upq_jax.envs.TASKS`) goes through the

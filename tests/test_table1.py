@@ -364,7 +364,27 @@ def test_without_rliable_it_stops_before_running_anything(monkeypatch, tmp_path,
                      "--out", str(tmp_path / "o")])
     assert e.value.code == 2 and not ran and not (tmp_path / "o").exists()
     err = capsys.readouterr().err.strip().splitlines()[-1]
-    assert "the aggregate needs rliable" in err and "pip install" in err
+    assert "the aggregate needs rliable" in err and "pip install" in err and "--run-only" in err
+
+
+def test_run_only_runs_and_publishes_without_rliable_and_tabulates_nothing(monkeypatch, tmp_path, capsys):
+    def missing():
+        raise ImportError("No module named 'rliable'")
+
+    ran = []
+    monkeypatch.setattr(table1, "_rliable", missing)
+    monkeypatch.setattr(table1, "run_missing", lambda *a, **k: ran.append(a[0]) or a[0][1:])
+    monkeypatch.setattr(table1, "write_outputs", lambda *a, **k: pytest.fail("--run-only tabulated"))
+    argv = ["--tasks", "hopper-medium", "walker2d-medium", "--results", str(tmp_path / "r"),
+            "--work", str(tmp_path / "w"), "--out", str(tmp_path / "o")]
+    assert table1.main(["--run-only", *argv]) == 2  # walker2d-medium failed (above)
+    assert ran == [["hopper-medium", "walker2d-medium"]]
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == {
+        "ran": ["hopper-medium", "walker2d-medium"], "failed": ["walker2d-medium"]}
+    with pytest.raises(SystemExit) as e:
+        table1.main(["--run-only", "--collect-only", *argv])
+    assert e.value.code == 2 and len(ran) == 1
+    assert "exclude each other" in capsys.readouterr().err.strip().splitlines()[-1]
 
 
 def test_last_evals_mean_averages_each_runs_own_last_ten():
