@@ -6,10 +6,11 @@ the first one's gaps (the GPU waits on the host's physics for part of every epoc
 The script starts worker processes (itself with --worker), each with its share of the
 accelerator's memory (`bench.share_accelerator(processes)`, the same share alone and side by
 side): first one alone, then --processes at once. A worker builds a benchmark sweep
-(`bench.training.finetune_epoch_case`: --runs runs of a fresh 4-member agent, a random dataset, 1000 env
-steps and updates per epoch, 5 evaluation episodes per run in the training scan, as the
-pipeline's sweeps), compiles it and runs one epoch untimed, waits until every worker of its
-round is that far, then times --epochs epochs back to back. The record: each round's seconds
+(`bench.training.finetune_epoch_case`: --runs runs of a fresh 4-member agent or of the shipped
+ensemble --ensemble names, a random dataset, 1000 env steps and updates per epoch, 5 evaluation
+episodes per run in the training scan (--site), as the pipeline's sweeps), compiles it and runs
+one epoch untimed, waits until every worker of its round is that far, then times --epochs
+epochs back to back. The record: each round's seconds
 per epoch (the median of each worker's epochs), and the throughput of the pair against one
 sweep after the other, ``processes * alone / side_by_side`` (above 1: running them together
 gains).
@@ -35,7 +36,8 @@ from upq_jax.checkpoint import write_json
 def worker(args) -> None:
     import jax
 
-    epoch, _ = finetune_epoch_case(args.runs, "train", args.env, args.size, args.steps, args.episodes)
+    epoch, _ = finetune_epoch_case(args.runs, args.site, args.env, args.size, args.steps, args.episodes,
+                                   ensemble=args.ensemble)
     t = time.perf_counter()
     jax.block_until_ready(epoch())
     first = time.perf_counter() - t
@@ -62,7 +64,8 @@ def one_round(args, n: int) -> list[dict]:
     with tempfile.TemporaryDirectory() as sync:
         cmd = [sys.executable, __file__, "-", "--sync", sync, "--runs", str(args.runs), "--epochs", str(args.epochs),
                "--env", args.env, "--size", str(args.size), "--steps", str(args.steps),
-               "--episodes", str(args.episodes)]
+               "--episodes", str(args.episodes), "--site", args.site] + (
+                   ["--ensemble", args.ensemble] if args.ensemble else [])
         procs = [subprocess.Popen(cmd + ["--worker", str(i)], env=env) for i in range(n)]
         while sum((Path(sync) / f"ready-{i}").exists() for i in range(n)) < n:
             if any(p.poll() not in (None, 0) for p in procs):
@@ -84,6 +87,10 @@ def main(argv=None) -> int:
     p.add_argument("--size", type=int, default=1_000_000, help="offline dataset size")
     p.add_argument("--steps", type=int, default=1000, help="env steps and updates per epoch")
     p.add_argument("--episodes", type=int, default=5, help="evaluation episodes per run per epoch")
+    p.add_argument("--site", default="train", choices=("collect", "train"),
+                   help="where the evaluation runs: the collection or the training scan (default train)")
+    p.add_argument("--ensemble", default=None,
+                   help="start from this shipped ensemble (a task name or a file) instead of a fresh agent")
     p.add_argument("--worker", type=int, default=None, help=argparse.SUPPRESS)
     p.add_argument("--sync", default=None, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
@@ -101,7 +108,7 @@ def main(argv=None) -> int:
               "what": __doc__.split("\n\n")[0].replace("\n", " "),
               "reproduce": "python experiments/benchmarks/sweeps_side_by_side.py OUT.json " + " ".join(
                   f"--{k} {getattr(args, k)}" for k in ("processes", "runs", "epochs", "env", "size", "steps",
-                                                         "episodes")),
+                                                         "episodes", "site", "ensemble") if getattr(args, k)),
               "memory_fraction": env_share(args.processes),
               "alone": {"epoch_s": alone_s, "epochs": alone[0]["epoch_s"],
                         "compile_and_first_s": alone[0]["compile_and_first_s"]},

@@ -14,6 +14,7 @@ from upq_jax.agents import cql, upq
 from upq_jax.bench.common import device_info, random_batch, random_dataset, time_fn
 from upq_jax.envs import make_env
 from upq_jax.networks import AgentSpec
+from upq_jax.pipeline.ensembles import resolve_ensemble
 from upq_jax.replay import density
 from upq_jax.training import finetune as F
 from upq_jax.training import pretrain
@@ -91,15 +92,29 @@ def bench_pretrain(n_agents: tuple[int, ...] = (4,), steps: int = 1000, batch: i
 
 
 def finetune_inputs(runs: int, loop, env_name: str = "hopper", backend: str = "mujoco", hidden=(256, 256),
-                    size: int = 1_000_000, epochs: int = 200, precision: str = "default"):
+                    size: int = 1_000_000, epochs: int = 200, precision: str = "default",
+                    ensemble: str | None = None):
     """(env, spec, offline [size], states [runs], hparams [runs]) of a benchmark sweep: a freshly
     initialised 4-member agent (networks at matmul `precision`), a random dataset, betas 0, 0.01,
     0.02, ... (speed does not depend on the values), an online ring for `epochs` epochs of
-    `loop.env_steps` steps."""
+    `loop.env_steps` steps. `ensemble` (a shipped ensemble's task name or a file,
+    `pipeline.resolve_ensemble`): its pretrained members instead of a fresh agent (`hidden` is
+    then theirs), so that evaluation episodes last as long as a trained policy's; a fresh actor's
+    hopper episodes end within about 150 steps, and the envs of ended episodes are held."""
     env = make_env(env_name, backend)
-    spec = AgentSpec(env.obs_dim, env.action_dim, tuple(hidden), precision)
     offline = random_dataset(jax.random.key(0), env.obs_dim, env.action_dim, size).transitions
-    agent = upq.init(jax.random.key(1), upq.UPQConfig(spec, 4))
+    if ensemble is None:
+        spec = AgentSpec(env.obs_dim, env.action_dim, tuple(hidden), precision)
+        agent = upq.init(jax.random.key(1), upq.UPQConfig(spec, 4))
+    else:
+        path = resolve_ensemble(ensemble)
+        spec, params, _ = pretrain.load_ensemble(path)
+        if (spec.obs_dim, spec.action_dim) != (env.obs_dim, env.action_dim):
+            raise ValueError(f"{path}: ensemble dims ({spec.obs_dim}, {spec.action_dim}) do not match "
+                             f"{env_name} ({env.obs_dim}, {env.action_dim})")
+        spec = dataclasses.replace(spec, precision=precision)
+        agent = upq.from_members(upq.UPQConfig(spec, int(params["log_alpha"].shape[0])), params["actor"],
+                                 params["critic"])
     states = F.init_runs(jax.random.split(jax.random.key(2), runs), agent, offline, env, loop,
                          capacity=epochs * loop.env_steps)
     hps = pytree.stack([F.FinetuneHParams(upq.UPQHParams.create(env.action_dim, beta=0.01 * i),
@@ -108,12 +123,13 @@ def finetune_inputs(runs: int, loop, env_name: str = "hopper", backend: str = "m
 
 
 def finetune_epoch_case(runs: int, site: str, env_name: str = "hopper", size: int = 1_000_000, steps: int = 1000,
-                        episodes: int = 5, precision: str = "default"):
+                        episodes: int = 5, precision: str = "default", ensemble: str | None = None):
     """(an epoch, a first epoch of 10 update chunks) of a benchmark sweep of `runs` (see
-    `finetune_inputs`): `steps` env steps and updates, `episodes` evaluation episodes played at
-    `site` ("collect" or "train"); each a function to time."""
+    `finetune_inputs`, also for `ensemble`): `steps` env steps and updates, `episodes` evaluation
+    episodes played at `site` ("collect" or "train"); each a function to time."""
     loop = F.LoopConfig(env_steps=steps, updates=steps, eval_episodes=episodes, eval_in=site)
-    env, _, offline, states, hps = finetune_inputs(runs, loop, env_name=env_name, size=size, precision=precision)
+    env, _, offline, states, hps = finetune_inputs(runs, loop, env_name=env_name, size=size, precision=precision,
+                                                   ensemble=ensemble)
     fn = F.make_epoch_fn(env, loop, "epoch", evaluate=True)
     keys = jax.random.split(jax.random.key(3), runs)
     return (lambda: fn(states, hps, offline, 1, keys)), (lambda: fn(states, hps, offline, 10, keys))
