@@ -39,7 +39,9 @@ the pipeline's default layout) and writes into --out (default experiments/result
   (``return_mean``, ``return_std``: sample std, ddof 1), ``last10_mean`` (each seed's mean of its
   last 10 evaluations, averaged over seeds), ``score`` (the D4RL normalised score of
   ``return_mean``), the paper's Table 1 return and its normalised score, the online env steps,
-  the dataset's source, whether the folder is comparable to the paper (the paper preset,
+  ``largest_q`` and ``largest_u`` (over the method's runs and fine-tuning epochs, the largest
+  mean Q on a batch and the largest disagreement U of the ensemble's target Q: a run whose
+  critics run away shows there, where its final return may not), the dataset's source, whether the folder is comparable to the paper (the paper preset,
   unchanged but for seeds and betas, on D4RL's data: `upq_jax.pipeline.report.comparable`), its
   ``protocol`` ("current", or "superseded: " and why: a dataset of an older recipe or CQL's older
   estimator, `upq_jax.pipeline.report.superseded`; for the fine-tuning cells also episodes that
@@ -102,7 +104,7 @@ from upq_jax.pipeline.restore import pretraining_differences
 
 BETAS = (0.1, 0.01, 0.001, 0.0)
 COLUMNS = ("task", "method", "seeds", "return_mean", "return_std", "last10_mean", "score", "paper", "paper_score",
-           "env_steps", "dataset_source", "comparable", "protocol", "device")
+           "env_steps", "largest_q", "largest_u", "dataset_source", "comparable", "protocol", "device")
 
 
 def task_folder(results: Path, task: str, preset: str) -> Path:
@@ -111,23 +113,53 @@ def task_folder(results: Path, task: str, preset: str) -> Path:
     return nested if not (flat / "config.json").exists() and (nested / "config.json").exists() else flat
 
 
-def read_evaluations(folder: Path) -> list[dict]:
-    """Every fine-tuning evaluation of a results folder, one dict per run and evaluation:
-    {"method", "beta", "seed", "env_steps", "return"}; from ``metrics.csv`` (its finetune rows that
-    hold a return) where the folder has one, else from ``finetune/metrics.jsonl`` and ``stage.json``."""
+def _given(v) -> bool:
+    return v is not None and v != ""
+
+
+def run_rows(folder: Path) -> list[tuple[float, int, dict]]:
+    """Every fine-tuning run's metrics rows, as (beta, seed, {metric: value}): from ``metrics.csv``'s
+    finetune rows where the folder has one (values as text, "" where a row lacks one), else from
+    ``finetune/metrics.jsonl`` or its published ``.gz`` (per-run lists, indexed as
+    ``finetune/stage.json``'s "runs")."""
     tidy = folder / "metrics.csv"
     if tidy.exists():
         with tidy.open(newline="") as f:
-            rows = [r for r in csv.DictReader(f) if r.get("stage", "finetune") == "finetune" and r.get("return")]
-        evals = [(r["beta"], r["seed"], r.get("eval_env_steps") or r["env_steps"], r["return"]) for r in rows]
-    else:
-        stage = folder / "finetune" / "stage.json"
-        runs = json.loads(stage.read_text()).get("runs", []) if stage.exists() else []
-        evals = [(run["beta"], run["seed"], row["eval_env_steps"][i], row["return"][i])
-                 for row in read_jsonl(folder / "finetune" / "metrics.jsonl") if runs and "return" in row
-                 for i, run in enumerate(runs)]
-    return [{"method": method_name(float(b)), "beta": float(b), "seed": int(float(s)), "env_steps": int(float(t)),
-             "return": float(r)} for b, s, t, r in evals]
+            return [(float(r["beta"]), int(float(r["seed"])), r) for r in csv.DictReader(f)
+                    if r.get("stage", "finetune") == "finetune"]
+    stage = folder / "finetune" / "stage.json"
+    runs = json.loads(stage.read_text()).get("runs", []) if stage.exists() else []
+    if not runs:
+        return []
+    return [(float(run["beta"]), int(run["seed"]), {k: v[i] if isinstance(v, list) else v for k, v in row.items()})
+            for row in read_jsonl(folder / "finetune" / "metrics.jsonl") for i, run in enumerate(runs)]
+
+
+def evaluations(rows: list[tuple[float, int, dict]]) -> list[dict]:
+    """The evaluations among `run_rows`, one dict per run and evaluation:
+    {"method", "beta", "seed", "env_steps", "return"}."""
+    return [{"method": method_name(b), "beta": b, "seed": s,
+             "env_steps": int(float(r["eval_env_steps"] if _given(r.get("eval_env_steps")) else r["env_steps"])),
+             "return": float(r["return"])} for b, s, r in rows if _given(r.get("return"))]
+
+
+def read_evaluations(folder: Path) -> list[dict]:
+    """Every fine-tuning evaluation of a results folder (`evaluations` of its `run_rows`)."""
+    return evaluations(run_rows(folder))
+
+
+def critic_extremes(rows: list[tuple[float, int, dict]]) -> dict[str, dict[str, float]]:
+    """method -> {"largest_q": the largest mean Q on a fine-tuning batch (``q_mean``), "largest_u":
+    the largest disagreement of the ensemble's target Q (``u_mean``, U of Eq. 3)}, over its runs
+    and epochs (finite values; a key only where the rows record that metric). A run whose
+    critics run away shows here, where its final return may not."""
+    out: dict[str, dict[str, float]] = {}
+    for b, _, r in rows:
+        for key, metric in (("largest_q", "q_mean"), ("largest_u", "u_mean")):
+            if _given(r.get(metric)) and np.isfinite(v := float(r[metric])):
+                cell = out.setdefault(method_name(b), {})
+                cell[key] = max(cell.get(key, -np.inf), v)
+    return out
 
 
 def curves(evals: list[dict]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -152,7 +184,7 @@ def cql_returns(folder: Path) -> np.ndarray | None:
 
 
 def _cell(task: str, method: str, final: np.ndarray | None, last10: float | None, env_steps: int | None,
-          info: dict) -> dict:
+          info: dict, critics: dict | None = None) -> dict:
     paper = paper_value(task, method)
     row = {"task": task, "method": method, "seeds": 0 if final is None else len(final), **info,
            "paper": paper, "paper_score": None if paper is None else round(float(normalized_score(task, paper)), 2)}
@@ -161,6 +193,7 @@ def _cell(task: str, method: str, final: np.ndarray | None, last10: float | None
                    return_std=None if len(final) < 2 else round(sample_std(final), 2),
                    last10_mean=None if last10 is None else round(last10, 2),
                    score=round(float(normalized_score(task, final.mean())), 2), env_steps=env_steps)
+        row.update({k: round(v, 2) for k, v in (critics or {}).items()})
     return {c: row.get(c) for c in COLUMNS}
 
 
@@ -180,7 +213,8 @@ def collect(results: Path, preset: str) -> tuple[list[dict], dict, dict]:
         have = {}  # method -> (final returns [seeds], last-10 mean, env steps)
         if (cql := cql_returns(folder)) is not None:
             have["CQL"] = (cql, None, 0)
-        task_curves = curves(read_evaluations(folder))
+        fine_tuning = run_rows(folder)
+        task_curves, critics = curves(evaluations(fine_tuning)), critic_extremes(fine_tuning)
         for method, (steps, ret) in task_curves.items():
             done = [r[np.isfinite(r)] for r in ret]
             have[method] = (np.array([r[-1] for r in done]), last_evals_mean(done),
@@ -196,7 +230,7 @@ def collect(results: Path, preset: str) -> tuple[list[dict], dict, dict]:
         for method in dict.fromkeys(METHODS + tuple(have)):
             why = protocol.get("CQL" if method == "CQL" else "online")
             cell = {**info, "protocol": None if why is None else "superseded: " + "; ".join(why) if why else "current"}
-            rows.append(_cell(task, method, *have.get(method, (None, None, None)), cell))
+            rows.append(_cell(task, method, *have.get(method, (None, None, None)), cell, critics.get(method)))
         if task_curves:
             panels[task] = (task_curves, {m: paper_value(task, m) for m in task_curves})
         elif "CQL" in have:  # a pretraining alone: its CQL cell, fine-tuning to come
@@ -276,6 +310,11 @@ def _num(x, digits: int = 1) -> str:
     return "-" if x is None else f"{x:.{digits}f}"
 
 
+def _big(x) -> str:
+    """A magnitude that may run to 1e8: 1 decimal below 10^4, else 3 significant digits."""
+    return "-" if x is None else f"{x:.1f}" if abs(x) < 1e4 else f"{x:.3g}"
+
+
 def to_markdown(rows: list[dict], agg: dict, preset: str = "paper") -> str:
     by = {(r["task"], r["method"]): r for r in rows}
     tasks = list(dict.fromkeys(r["task"] for r in rows))
@@ -304,15 +343,18 @@ def to_markdown(rows: list[dict], agg: dict, preset: str = "paper") -> str:
               f"last {LAST_EVALS}: each seed's mean of its last {LAST_EVALS} evaluations, averaged over seeds; "
               "normalised: "
               "D4RL score of the final mean; comparable: the paper preset, unchanged but for seeds and betas, "
-              "on D4RL's data.", "",
+              "on D4RL's data; largest Q / U: over the runs' fine-tuning epochs, the largest mean Q on a batch "
+              "and the largest disagreement U of the ensemble's target Q (Eq. 3), where a run's critics running "
+              "away show.", "",
               "| task | method | seeds | final return | last 10 | normalised | paper | paper normalised | "
-              "online env steps | data | comparable | protocol | device |", "|" + "---|" * 13]
+              "online env steps | largest Q | largest U | data | comparable | protocol | device |", "|" + "---|" * 15]
     for r in rows:
         ran = bool(r["seeds"])
         lines.append(f"| {r['task']} | {r['method']} | {r['seeds']} | "
                      + (f"{r['return_mean']:.1f} +- {_num(r['return_std'])}" if ran else "-")
                      + f" | {_num(r['last10_mean'])} | {_num(r['score'])} | {_num(r['paper'])} | "
-                       f"{_num(r['paper_score'])} | {r['env_steps'] if ran else '-'} | {r['dataset_source'] or '-'} | "
+                       f"{_num(r['paper_score'])} | {r['env_steps'] if ran else '-'} | {_big(r['largest_q'])} | "
+                       f"{_big(r['largest_u'])} | {r['dataset_source'] or '-'} | "
                        f"{'-' if r['comparable'] is None else 'yes' if r['comparable'] else 'no'} | "
                        f"{r['protocol'] or '-'} | {r['device'] or '-'} |")
     return "\n".join(lines + ["", *aggregate_markdown(agg)]) + "\n"

@@ -93,6 +93,11 @@ def test_a_published_pretraining_at_its_tasks_own_preset_settings_is_taken_up(mo
         assert (calls[0][-2:] == taken) if taken else ("--pretrained-from" not in calls[0]), seed
 
 
+def _q(run, epoch):
+    """The fake runs' mean Q: run 3 (Off2OnRL, seed 0) runs away after epoch 9."""
+    return 250.0 + run + epoch + (1e8 * (epoch - 9) if run == 3 and epoch > 9 else 0.0)
+
+
 def fake_folder(folder, task, returns, agents, tidy=False, config=None, source="d4rl"):
     """A results folder as the pipeline writes it; returns [seeds, betas, evals] -> the runs' evaluations."""
     runs = [{"beta": b, "seed": s} for s in range(returns.shape[0]) for b in BETAS]
@@ -109,7 +114,7 @@ def fake_folder(folder, task, returns, agents, tidy=False, config=None, source="
     if tidy:
         with (folder / "metrics.csv").open("w", newline="") as f:
             w = csv.DictWriter(f, ["stage", "epoch", "task", "method", "beta", "seed", "env_steps", "return",
-                                   "critic_loss"])
+                                   "critic_loss", "q_mean", "u_mean"])
             w.writeheader()
             w.writerow({"stage": "pretrain", "epoch": 5, "task": task, "return": 123.0})
             for e in range(N_EVALS):
@@ -117,12 +122,15 @@ def fake_folder(folder, task, returns, agents, tidy=False, config=None, source="
                     w.writerow({"stage": "finetune", "epoch": e, "task": task, "method": "x", "beta": run["beta"],
                                 "seed": run["seed"], "env_steps": steps[e], "return": per_run[i, e]})
                     w.writerow({"stage": "finetune", "epoch": e, "task": task, "beta": run["beta"],
-                                "seed": run["seed"], "env_steps": steps[e], "critic_loss": 1.0})
+                                "seed": run["seed"], "env_steps": steps[e], "critic_loss": 1.0,
+                                "q_mean": _q(i, e), "u_mean": _q(i, e) / 100})
     else:
         lines = []
         for e in range(N_EVALS):
             lines.append({"epoch": e, "return": list(per_run[:, e]), "eval_env_steps": [int(steps[e])] * len(runs)})
-            lines.append({"epoch": e, "critic_loss": [1.0] * len(runs)})  # a training row without evaluation
+            lines.append({"epoch": e, "critic_loss": [1.0] * len(runs),  # a training row without evaluation
+                          "q_mean": [_q(i, e) for i in range(len(runs))],
+                          "u_mean": [_q(i, e) / 100 for i in range(len(runs))]})
         (folder / "finetune" / "metrics.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
 
 
@@ -165,12 +173,15 @@ def test_csv_numbers_are_numpy_over_seeds(results):
             assert float(r["last10_mean"]) == pytest.approx(ret[:, j, -10:].mean(), abs=0.006)
             assert float(r["score"]) == pytest.approx(_score(task, final.mean()), abs=0.006)
             assert int(r["env_steps"]) == 1000 * (N_EVALS - 1)
+            q = max(_q(seed * len(BETAS) + j, e) for seed in range(len(ret)) for e in range(N_EVALS))
+            assert float(r["largest_q"]) == pytest.approx(q) and float(r["largest_u"]) == pytest.approx(q / 100)
             assert float(r["paper"]) == paper_value(task, r["method"])
             current = task != "walker2d-medium-replay"
             assert r["dataset_source"] == "d4rl" and r["comparable"] == str(current)
             assert r["protocol"] == "current" if current else r["protocol"].startswith("superseded: CQL's next")
         cql = by[(task, "CQL")]
         assert int(cql["seeds"]) == 4 and cql["last10_mean"] == "" and int(cql["env_steps"]) == 0
+        assert cql["largest_q"] == cql["largest_u"] == ""
         assert float(cql["return_mean"]) == pytest.approx(agents.mean(), abs=0.006)
         assert float(cql["return_std"]) == pytest.approx(agents.std(ddof=1), abs=0.006)
     assert by[("halfcheetah-random", "CQL")]["comparable"] == "False"  # a changed setting, generated data
@@ -185,6 +196,10 @@ def test_markdown_marks_missing_cells_and_reports_the_aggregate(results):
     md = (results["out"] / "table1.md").read_text()
     assert "| walker2d-random | - [372.2] | - [2706.1] | - [2224.1] | - [3190.8] | - [2759.2] |" in md
     assert "(n=3)" in md and "(n=2)" in md
+    off2on = next(x for x in md.splitlines() if x.startswith("| hopper-medium-replay | Off2OnRL | 3 |"))
+    assert "| 13000 | 4e+08 | 4e+06 | d4rl |" in off2on  # its seed 0's critics run away (_q)
+    b01 = next(x for x in md.splitlines() if x.startswith("| hopper-medium-replay | UPQ b=0.1 | 3 |"))
+    assert f"| 13000 | {_q(8, N_EVALS - 1):.1f} | {_q(8, N_EVALS - 1) / 100:.1f} | d4rl |" in b01
     assert ("Tasks with results: 4 of 12; made by the current protocol: 2 (walker2d-medium, hopper-medium-replay); "
             "comparable to the paper: 2 (walker2d-medium, hopper-medium-replay).") in md
     assert "| walker2d-medium-replay (superseded) | " in md and "| walker2d-medium | " in md
