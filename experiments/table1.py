@@ -41,8 +41,9 @@ the pipeline's default layout) and writes into --out (default experiments/result
   ``return_mean``), the paper's Table 1 return and its normalised score, the online env steps,
   ``largest_q`` and ``largest_u`` (over the method's runs and fine-tuning epochs, the largest
   mean Q on a batch and the largest disagreement U of the ensemble's target Q: a run whose
-  critics run away shows there, where its final return may not), the dataset's source, whether the folder is comparable to the paper (the paper preset,
-  unchanged but for seeds and betas, on D4RL's data: `upq_jax.pipeline.report.comparable`), its
+  critics run away shows there, where its final return may not), the dataset's source, whether
+  the folder is comparable to the paper (the paper preset, unchanged but for seeds and betas, on
+  D4RL's data: `upq_jax.pipeline.report.comparable`), its
   ``protocol`` ("current", or "superseded: " and why: a dataset of an older recipe or CQL's older
   estimator, `upq_jax.pipeline.report.superseded`; for the fine-tuning cells also episodes that
   ran on across epochs, `finetune_superseded`) and the device that ran it. The CQL row is
