@@ -10,10 +10,9 @@ side): first one alone, then --processes at once. A worker builds a benchmark sw
 ensemble --ensemble names, a random dataset, 1000 env steps and updates per epoch, 5 evaluation
 episodes per run in the training scan (--site), as the pipeline's sweeps), compiles it and runs
 one epoch untimed, waits until every worker of its round is that far, then times --epochs
-epochs back to back. The record: each round's seconds
-per epoch (the median of each worker's epochs), and the throughput of the pair against one
-sweep after the other, ``processes * alone / side_by_side`` (above 1: running them together
-gains).
+epochs back to back. The record: each round's seconds per epoch (the median of each worker's
+epochs), and the throughput of the pair against one sweep after the other,
+``processes * alone / side_by_side`` (above 1: running them together gains).
 """
 
 from __future__ import annotations
@@ -60,7 +59,7 @@ def env_share(processes: int) -> str:
 
 def one_round(args, n: int) -> list[dict]:
     """`n` workers at once; each one's timed epochs."""
-    env = bench.share_accelerator(args.processes, os.environ)
+    env = {**os.environ, "XLA_PYTHON_CLIENT_MEM_FRACTION": env_share(args.processes)}
     with tempfile.TemporaryDirectory() as sync:
         cmd = [sys.executable, __file__, "-", "--sync", sync, "--runs", str(args.runs), "--epochs", str(args.epochs),
                "--env", args.env, "--size", str(args.size), "--steps", str(args.steps),
