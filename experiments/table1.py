@@ -94,9 +94,12 @@ from upq_jax.pipeline.publish import PublishError, publish
 from upq_jax.pipeline.report import (
     LAST_EVALS,
     comparable,
+    critic_extremes,
     finetune_superseded,
     last_evals_mean,
+    magnitude,
     overrides,
+    per_run,
     same_protocol,
     sample_std,
     superseded,
@@ -121,8 +124,7 @@ def _given(v) -> bool:
 def run_rows(folder: Path) -> list[tuple[float, int, dict]]:
     """Every fine-tuning run's metrics rows, as (beta, seed, {metric: value}): from ``metrics.csv``'s
     finetune rows where the folder has one (values as text, "" where a row lacks one), else from
-    ``finetune/metrics.jsonl`` or its published ``.gz`` (per-run lists, indexed as
-    ``finetune/stage.json``'s "runs")."""
+    ``finetune/metrics.jsonl`` or its published ``.gz`` (`report.per_run`)."""
     tidy = folder / "metrics.csv"
     if tidy.exists():
         with tidy.open(newline="") as f:
@@ -130,10 +132,7 @@ def run_rows(folder: Path) -> list[tuple[float, int, dict]]:
                     if r.get("stage", "finetune") == "finetune"]
     stage = folder / "finetune" / "stage.json"
     runs = json.loads(stage.read_text()).get("runs", []) if stage.exists() else []
-    if not runs:
-        return []
-    return [(float(run["beta"]), int(run["seed"]), {k: v[i] if isinstance(v, list) else v for k, v in row.items()})
-            for row in read_jsonl(folder / "finetune" / "metrics.jsonl") for i, run in enumerate(runs)]
+    return per_run(read_jsonl(folder / "finetune" / "metrics.jsonl"), runs) if runs else []
 
 
 def evaluations(rows: list[tuple[float, int, dict]]) -> list[dict]:
@@ -147,20 +146,6 @@ def evaluations(rows: list[tuple[float, int, dict]]) -> list[dict]:
 def read_evaluations(folder: Path) -> list[dict]:
     """Every fine-tuning evaluation of a results folder (`evaluations` of its `run_rows`)."""
     return evaluations(run_rows(folder))
-
-
-def critic_extremes(rows: list[tuple[float, int, dict]]) -> dict[str, dict[str, float]]:
-    """method -> {"largest_q": the largest mean Q on a fine-tuning batch (``q_mean``), "largest_u":
-    the largest disagreement of the ensemble's target Q (``u_mean``, U of Eq. 3)}, over its runs
-    and epochs (finite values; a key only where the rows record that metric). A run whose
-    critics run away shows here, where its final return may not."""
-    out: dict[str, dict[str, float]] = {}
-    for b, _, r in rows:
-        for key, metric in (("largest_q", "q_mean"), ("largest_u", "u_mean")):
-            if _given(r.get(metric)) and np.isfinite(v := float(r[metric])):
-                cell = out.setdefault(method_name(b), {})
-                cell[key] = max(cell.get(key, -np.inf), v)
-    return out
 
 
 def curves(evals: list[dict]) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -311,11 +296,6 @@ def _num(x, digits: int = 1) -> str:
     return "-" if x is None else f"{x:.{digits}f}"
 
 
-def _big(x) -> str:
-    """A magnitude that may run to 1e8: 1 decimal below 10^4, else 3 significant digits."""
-    return "-" if x is None else f"{x:.1f}" if abs(x) < 1e4 else f"{x:.3g}"
-
-
 def to_markdown(rows: list[dict], agg: dict, preset: str = "paper") -> str:
     by = {(r["task"], r["method"]): r for r in rows}
     tasks = list(dict.fromkeys(r["task"] for r in rows))
@@ -354,8 +334,8 @@ def to_markdown(rows: list[dict], agg: dict, preset: str = "paper") -> str:
         lines.append(f"| {r['task']} | {r['method']} | {r['seeds']} | "
                      + (f"{r['return_mean']:.1f} +- {_num(r['return_std'])}" if ran else "-")
                      + f" | {_num(r['last10_mean'])} | {_num(r['score'])} | {_num(r['paper'])} | "
-                       f"{_num(r['paper_score'])} | {r['env_steps'] if ran else '-'} | {_big(r['largest_q'])} | "
-                       f"{_big(r['largest_u'])} | {r['dataset_source'] or '-'} | "
+                       f"{_num(r['paper_score'])} | {r['env_steps'] if ran else '-'} | {magnitude(r['largest_q'])} | "
+                       f"{magnitude(r['largest_u'])} | {r['dataset_source'] or '-'} | "
                        f"{'-' if r['comparable'] is None else 'yes' if r['comparable'] else 'no'} | "
                        f"{r['protocol'] or '-'} | {r['device'] or '-'} |")
     return "\n".join(lines + ["", *aggregate_markdown(agg)]) + "\n"

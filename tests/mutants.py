@@ -253,6 +253,9 @@ MUTANTS = [
     M("cache-keeps-unlocked-entries", "drop", "compile_cache.py",
       "        drop_unlocked_entries(target)", "        pass",
       ("test_compile_cache.py::test_entries_written_without_the_limit_are_removed_so_new_ones_can_be_written",)),
+    M("critic-extremes-last-not-largest", "drop", "pipeline/report.py",
+      "cell[key] = max(cell.get(key, -np.inf), v)", "cell[key] = v",
+      ("test_pipeline.py::test_summary_rows_match_table1s_definitions",)),
     # ---- pipeline/restore.py (a published pretraining taken up again)
     M("restore-on-other-data", "drop", "pipeline/restore.py",
       "    if any(before.get(k) != here[k] for k in SAME_DATA):", "    if False:",

@@ -437,9 +437,12 @@ def test_summary_rows_match_table1s_definitions(tmp_path):
     runs = [{"beta": b, "seed": s} for s in range(3) for b in (0.01, 0.0)] + [{"beta": 0.1, "seed": 0}]
     (out / "finetune" / "stage.json").write_text(json.dumps({"runs": runs}))
     ret = rng.normal(2000.0, 300.0, (14, len(runs)))  # 14 evaluations x 7 runs
+    q, u = rng.uniform(200.0, 300.0, (15, len(runs))), rng.uniform(1.0, 5.0, (15, len(runs)))
+    q[9, 3], u[12, 3] = 3.2e8, 4.1e6  # Off2OnRL's seed 1 runs away (in a row without an evaluation)
     (out / "finetune" / "metrics.jsonl").write_text("".join(
-        json.dumps({"epoch": t, "return": list(ret[t]), "eval_env_steps": [1000 * t] * len(runs)}) + "\n"
-        for t in range(14)))
+        json.dumps({"epoch": t, "return": list(ret[t]), "eval_env_steps": [1000 * t] * len(runs),
+                    "q_mean": list(q[t]), "u_mean": list(u[t])}) + "\n" for t in range(14))
+        + json.dumps({"epoch": 14, "q_mean": list(q[14]), "u_mean": list(u[14])}) + "\n")
     s, curves = P_.summarize(out, "hopper-medium", "paper", device="test-device")
     rows = {r["method"]: r for r in s["table"]}
     for method, cols in (("UPQ b=0.01", [0, 2, 4]), ("Off2OnRL", [1, 3, 5])):
@@ -448,10 +451,15 @@ def test_summary_rows_match_table1s_definitions(tmp_path):
         assert r["return_std"] == pytest.approx(ret[-1, cols].std(ddof=1))
         assert r["last10_mean"] == pytest.approx(np.mean([ret[-10:, c].mean() for c in cols]))
         assert curves[method][1].shape == (3, 14)
+        assert r["largest_q"] == pytest.approx(q[:, cols].max()) and r["largest_u"] == pytest.approx(u[:, cols].max())
+    assert rows["Off2OnRL"]["largest_q"] == 3.2e8 and "largest_q" not in rows.get("CQL", {})
     single = rows["UPQ b=0.1"]
     assert single["n"] == 1 and single["return_std"] is None
     text = P_.format_table(s)
     assert f"| UPQ b=0.1 | {ret[-1, 6]:.1f} (n=1) |" in text and "mean of last 10 evals" in text
+    assert f"| {q[:, 6].max():.1f} / {u[:, 6].max():.1f} |" in next(
+        x for x in text.splitlines() if x.startswith("| UPQ b=0.1 |"))
+    assert "| 3.2e+08 / 4.1e+06 |" in next(x for x in text.splitlines() if x.startswith("| Off2OnRL |"))
 
 
 def test_summary_of_a_folder_with_pretraining_only(tmp_path):

@@ -111,20 +111,46 @@ def data_label(summary: dict) -> str:
     return DATA_SOURCES.get(source, source or "unrecorded")
 
 
+def per_run(rows: list[dict], runs: list[dict]) -> list[tuple[float, int, dict]]:
+    """metrics.jsonl rows (per-run lists, indexed as stage.json's `runs`) as one row per run:
+    (beta, seed, {metric: that run's value; scalars such as the epoch as they are})."""
+    return [(float(run["beta"]), int(run["seed"]), {k: v[i] if isinstance(v, list) else v for k, v in row.items()})
+            for row in rows for i, run in enumerate(runs)]
+
+
+def critic_extremes(rows) -> dict[str, dict[str, float]]:
+    """method -> {"largest_q": the largest mean Q on a fine-tuning batch (``q_mean``), "largest_u":
+    the largest disagreement U of the ensemble's target Q (``u_mean``, Eq. 3)}, over its runs and
+    epochs; `rows` are (beta, seed, {metric: value}) per run (`per_run`; values may be text, ""
+    where a row lacks one). Finite values only; a key only where the rows record that metric. A
+    run whose critics run away shows here, where its final return may not."""
+    out: dict[str, dict[str, float]] = {}
+    for beta, _, r in rows:
+        for key, metric in (("largest_q", "q_mean"), ("largest_u", "u_mean")):
+            value = r.get(metric)
+            if value is not None and value != "" and np.isfinite(v := float(value)):
+                cell = out.setdefault(method_name(beta), {})
+                cell[key] = max(cell.get(key, -np.inf), v)
+    return out
+
+
 def summarize(out: Path, task: str, preset: str, device: str | None = None) -> tuple[dict, dict]:
     """Final table of a finished (or partial) results folder: ours beside the paper's Table 1.
 
     `return_mean` is the last evaluation (mean over seeds) and `return_std` its sample std (ddof 1;
     None for one seed), `last10_mean` the mean of each run's last ten evaluations (less noisy), as
-    `experiments/table1.py` tabulates them; `comparable` is True only for the paper preset, unmodified
-    but for the seeds and betas swept, on D4RL's own data (see `comparable`).
+    `experiments/table1.py` tabulates them, `largest_q` / `largest_u` the method's `critic_extremes`;
+    `comparable` is True only for the paper preset, unmodified but for the seeds and betas swept, on
+    D4RL's own data (see `comparable`).
     A folder whose fine-tuning has not evaluated yet gives the CQL row alone (0 env steps).
     """
     env_name = parse_task(task)[0]
     changed = overrides(out, preset)
     stage = out / "finetune" / "stage.json"
     runs = json.loads(stage.read_text())["runs"] if stage.exists() else []
-    rows = [r for r in read_jsonl(out / "finetune" / "metrics.jsonl") if "return" in r] if runs else []
+    all_rows = read_jsonl(out / "finetune" / "metrics.jsonl") if runs else []
+    rows = [r for r in all_rows if "return" in r]
+    critics = critic_extremes(per_run(all_rows, runs))
     steps = np.array([r["eval_env_steps"][0] for r in rows])
     returns = np.array([r["return"] for r in rows])  # [T, R]
     table, curves = [], {}
@@ -148,7 +174,7 @@ def summarize(out: Path, task: str, preset: str, device: str | None = None) -> t
                       "return_std": sample_std(final), "n": len(idx),
                       "last10_mean": last_evals_mean(returns[:, idx].T),
                       "score": float(normalized_score(env_name, final.mean())),
-                      "initial_return": float(returns[0, idx].mean()),
+                      "initial_return": float(returns[0, idx].mean()), **critics.get(method, {}),
                       "paper": paper_value(task, method), "note": f"after {int(steps[-1])} env steps"})
     dataset = json.loads((out / "dataset.json").read_text()) if (out / "dataset.json").exists() else None
     summary = {"task": task, "preset": preset, "overrides": changed,
@@ -169,17 +195,24 @@ def preset_label(summary: dict) -> str:
     return summary["preset"] + (" (modified)" if changed else "")
 
 
+def magnitude(x) -> str:
+    """A value that may run to 1e8 (a runaway critic's Q): 1 decimal below 10^4, else 3
+    significant digits; "-" for None."""
+    return "-" if x is None else f"{x:.1f}" if abs(x) < 1e4 else f"{x:.3g}"
+
+
 def format_table(summary: dict) -> str:
     lines = [f"{summary['task']} (preset {preset_label(summary)}, data: {data_label(summary)}, "
              f"{summary['env_steps']} online env steps, {summary['device']})", "",
-             "| method | final return (ours) | mean of last 10 evals | normalised | paper (Table 1) | note |",
-             "|---|---|---|---|---|---|"]
+             "| method | final return (ours) | mean of last 10 evals | normalised | largest Q / U | paper (Table 1) "
+             "| note |", "|---|---|---|---|---|---|---|"]
     for r in summary["table"]:
         paper = "-" if r.get("paper") is None else f"{r['paper']:.1f}"
         last10 = f"{r['last10_mean']:.1f}" if "last10_mean" in r else "-"
         spread = "" if r["return_std"] is None else f" +- {r['return_std']:.1f}"
+        critics = " / ".join(magnitude(r.get(k)) for k in ("largest_q", "largest_u"))
         lines.append(f"| {r['method']} | {r['return_mean']:.1f}{spread} (n={r['n']}) | {last10} | "
-                     f"{r['score']:.1f} | {paper} | {r.get('note', '')} |")
+                     f"{r['score']:.1f} | {'-' if critics == '- / -' else critics} | {paper} | {r.get('note', '')} |")
     if summary.get("overrides"):
         changed = ", ".join(f"{k}={v}" for k, v in summary["overrides"].items())
         lines += ["", f"Changed from the preset: {changed}."]
