@@ -40,8 +40,9 @@ the pipeline's default layout) and writes into --out (default experiments/result
   last 10 evaluations, averaged over seeds), ``score`` (the D4RL normalised score of
   ``return_mean``), the paper's Table 1 return and its normalised score, the online env steps,
   ``largest_q`` and ``largest_u`` (over the method's runs and fine-tuning epochs, the largest
-  mean Q on a batch and the largest disagreement U of the ensemble's target Q: a run whose
-  critics run away shows there, where its final return may not), the dataset's source, whether
+  epoch mean of the ensemble's Q on the training batches and of U, the disagreement of the
+  members' target Q: `report.critic_extremes`; a run whose critics run away shows there, where
+  its final return may not), the dataset's source, whether
   the folder is comparable to the paper (the paper preset, unchanged but for seeds and betas, on
   D4RL's data: `upq_jax.pipeline.report.comparable`), its
   ``protocol`` ("current", or "superseded: " and why: a dataset of an older recipe or CQL's older
@@ -324,9 +325,9 @@ def to_markdown(rows: list[dict], agg: dict, preset: str = "paper") -> str:
               f"last {LAST_EVALS}: each seed's mean of its last {LAST_EVALS} evaluations, averaged over seeds; "
               "normalised: "
               "D4RL score of the final mean; comparable: the paper preset, unchanged but for seeds and betas, "
-              "on D4RL's data; largest Q / U: over the runs' fine-tuning epochs, the largest mean Q on a batch "
-              "and the largest disagreement U of the ensemble's target Q (Eq. 3), where a run's critics running "
-              "away show.", "",
+              "on D4RL's data; largest Q / U: over the runs' fine-tuning epochs, the largest epoch mean of the "
+              "ensemble's Q on the training batches and of U, the disagreement of the members' target Q (Eq. 3), "
+              "where a run's critics running away show.", "",
               "| task | method | seeds | final return | last 10 | normalised | paper | paper normalised | "
               "online env steps | largest Q | largest U | data | comparable | protocol | device |", "|" + "---|" * 15]
     for r in rows:

@@ -119,11 +119,12 @@ def per_run(rows: list[dict], runs: list[dict]) -> list[tuple[float, int, dict]]
 
 
 def critic_extremes(rows) -> dict[str, dict[str, float]]:
-    """method -> {"largest_q": the largest mean Q on a fine-tuning batch (``q_mean``), "largest_u":
-    the largest disagreement U of the ensemble's target Q (``u_mean``, Eq. 3)}, over its runs and
-    epochs; `rows` are (beta, seed, {metric: value}) per run (`per_run`; values may be text, ""
-    where a row lacks one). Finite values only; a key only where the rows record that metric. A
-    run whose critics run away shows here, where its final return may not."""
+    """method -> {"largest_q": the largest of its runs' epoch means of the ensemble's Q on the
+    training batches (``q_mean``), "largest_u": the largest of their epoch means of U, the
+    disagreement of the members' target Q at s' (``u_mean``, Eq. 3)}. `rows` are (beta, seed,
+    {metric: value}) per run (`per_run`; values may be text, "" where a row lacks one). Finite
+    values only; a key only where the rows record that metric. A run whose critics run away
+    shows here, where its final return may not."""
     out: dict[str, dict[str, float]] = {}
     for beta, _, r in rows:
         for key, metric in (("largest_q", "q_mean"), ("largest_u", "u_mean")):
