@@ -101,6 +101,7 @@ from upq_jax.pipeline.report import (
     magnitude,
     overrides,
     per_run,
+    recorded,
     same_protocol,
     sample_std,
     superseded,
@@ -116,10 +117,6 @@ def task_folder(results: Path, task: str, preset: str) -> Path:
     """``results/task``, or the pipeline's default ``results/task/preset`` where only that exists."""
     flat, nested = results / task, results / task / preset
     return nested if not (flat / "config.json").exists() and (nested / "config.json").exists() else flat
-
-
-def _given(v) -> bool:
-    return v is not None and v != ""
 
 
 def run_rows(folder: Path) -> list[tuple[float, int, dict]]:
@@ -140,8 +137,8 @@ def evaluations(rows: list[tuple[float, int, dict]]) -> list[dict]:
     """The evaluations among `run_rows`, one dict per run and evaluation:
     {"method", "beta", "seed", "env_steps", "return"}."""
     return [{"method": method_name(b), "beta": b, "seed": s,
-             "env_steps": int(float(r["eval_env_steps"] if _given(r.get("eval_env_steps")) else r["env_steps"])),
-             "return": float(r["return"])} for b, s, r in rows if _given(r.get("return"))]
+             "env_steps": int(float(r["eval_env_steps"] if recorded(r.get("eval_env_steps")) else r["env_steps"])),
+             "return": float(r["return"])} for b, s, r in rows if recorded(r.get("return"))]
 
 
 def read_evaluations(folder: Path) -> list[dict]:

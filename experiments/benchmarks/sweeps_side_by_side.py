@@ -59,7 +59,7 @@ def env_share(processes: int) -> str:
 
 def one_round(args, n: int) -> list[dict]:
     """`n` workers at once; each one's timed epochs."""
-    env = {**os.environ, "XLA_PYTHON_CLIENT_MEM_FRACTION": env_share(args.processes)}
+    env = bench.share_accelerator(args.processes)
     with tempfile.TemporaryDirectory() as sync:
         cmd = [sys.executable, __file__, "-", "--sync", sync, "--runs", str(args.runs), "--epochs", str(args.epochs),
                "--env", args.env, "--size", str(args.size), "--steps", str(args.steps),

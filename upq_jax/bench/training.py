@@ -109,9 +109,7 @@ def finetune_inputs(runs: int, loop, env_name: str = "hopper", backend: str = "m
     else:
         path = resolve_ensemble(ensemble)
         spec, params, _ = pretrain.load_ensemble(path)
-        if (spec.obs_dim, spec.action_dim) != (env.obs_dim, env.action_dim):
-            raise ValueError(f"{path}: ensemble dims ({spec.obs_dim}, {spec.action_dim}) do not match "
-                             f"{env_name} ({env.obs_dim}, {env.action_dim})")
+        pretrain.check_ensemble_dims(path, spec, env, env_name)
         spec = dataclasses.replace(spec, precision=precision)
         agent = upq.from_members(upq.UPQConfig(spec, int(params["log_alpha"].shape[0])), params["actor"],
                                  params["critic"])

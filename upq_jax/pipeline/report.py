@@ -111,6 +111,11 @@ def data_label(summary: dict) -> str:
     return DATA_SOURCES.get(source, source or "unrecorded")
 
 
+def recorded(value) -> bool:
+    """Whether a metrics value is there: not None, and not the "" of a tidy CSV's empty field."""
+    return value is not None and value != ""
+
+
 def per_run(rows: list[dict], runs: list[dict]) -> list[tuple[float, int, dict]]:
     """metrics.jsonl rows (per-run lists, indexed as stage.json's `runs`) as one row per run:
     (beta, seed, {metric: that run's value; scalars such as the epoch as they are})."""
@@ -128,8 +133,7 @@ def critic_extremes(rows) -> dict[str, dict[str, float]]:
     out: dict[str, dict[str, float]] = {}
     for beta, _, r in rows:
         for key, metric in (("largest_q", "q_mean"), ("largest_u", "u_mean")):
-            value = r.get(metric)
-            if value is not None and value != "" and np.isfinite(v := float(value)):
+            if recorded(r.get(metric)) and np.isfinite(v := float(r[metric])):
                 cell = out.setdefault(method_name(beta), {})
                 cell[key] = max(cell.get(key, -np.inf), v)
     return out

@@ -147,9 +147,7 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
         return d
     spec, params, _ = pretrain.load_ensemble(ensemble_path)
     sw = make_sweep(st, spec, int(params["log_alpha"].shape[0]))
-    if (sw.env.obs_dim, sw.env.action_dim) != (spec.obs_dim, spec.action_dim):
-        raise ValueError(f"{ensemble_path}: ensemble dims ({spec.obs_dim}, {spec.action_dim}) do not "
-                         f"match {st.task} ({sw.env.obs_dim}, {sw.env.action_dim})")
+    pretrain.check_ensemble_dims(ensemble_path, spec, sw.env, st.task)
     env, spec, runs, eval_on, loop_cfg, mesh = sw.env, sw.spec, sw.runs, sw.eval_on, sw.loop, sw.mesh
     k_eval = base_keys(cfg)[1]
     offline = dataset.transitions

@@ -126,6 +126,14 @@ def load_ensemble(path: str | Path) -> tuple[AgentSpec, dict, dict]:
     return spec, jax.tree.map(jnp.asarray, params), meta
 
 
+def check_ensemble_dims(path: str | Path, spec: AgentSpec, env, name: str) -> None:
+    """Refuse an ensemble (`load_ensemble`'s spec) whose observation and action sizes are not
+    those of `env` (named `name` in the one-line error)."""
+    if (spec.obs_dim, spec.action_dim) != (env.obs_dim, env.action_dim):
+        raise ValueError(f"{path}: ensemble dims ({spec.obs_dim}, {spec.action_dim}) do not match "
+                         f"{name} ({env.obs_dim}, {env.action_dim})")
+
+
 def drop_target_critics(path: str | Path, out: str | Path | None = None, half: bool = False) -> Path:
     """Rewrite an ensemble file (in place, atomically, or to `out`) without its target critics,
     40% of it: fine-tuning starts its target critics as copies of the critics (Off2OnRL), so
