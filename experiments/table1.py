@@ -312,13 +312,18 @@ def to_markdown(rows: list[dict], agg: dict, preset: str = "paper") -> str:
     ran = [t for t in tasks if by[(t, "CQL")]["comparable"] is not None]
     current = [t for t in ran if not old_task(t)]
     same = [t for t in ran if by[(t, "CQL")]["comparable"]]
-    lines += ["", f"Tasks with results: {len(ran)} of {len(tasks)}; made by the current protocol: {len(current)}"
+    pretrained_only = [t for t in ran if not any(by[(t, m)]["seeds"] for m in METHODS if m != "CQL")]
+    lines += ["", f"Tasks with results: {len(ran)} of {len(tasks)}"
+              + (f" ({len(pretrained_only)} pretrained, not yet fine-tuned: {', '.join(pretrained_only)})"
+                 if pretrained_only else "")
+              + f"; made by the current protocol: {len(current)}"
               + (f" ({', '.join(current)})" if current else "") + f"; comparable to the paper: {len(same)}"
-              + (f" ({', '.join(same)})." if same else "."), "",
-              "(superseded): made on a dataset of an older recipe, with CQL's older estimator, or fine-tuned with "
-              "episodes running on across epochs (the protocol column below says which cells and why); kept until "
-              "the task is made again, and left out of the aggregate.", *task_settings_note(preset),
-              "", "## Every cell", "",
+              + (f" ({', '.join(same)})." if same else ".")]
+    if any(old_task(t) for t in ran):
+        lines += ["", "(superseded): made on a dataset of an older recipe, with CQL's older estimator, or fine-tuned "
+                  "with episodes running on across epochs (the protocol column below says which cells and why); "
+                  "kept until the task is made again, and left out of the aggregate."]
+    lines += [*task_settings_note(preset), "", "## Every cell", "",
               f"last {LAST_EVALS}: each seed's mean of its last {LAST_EVALS} evaluations, averaged over seeds; "
               "normalised: "
               "D4RL score of the final mean; comparable: the paper preset, unchanged but for seeds and betas, "

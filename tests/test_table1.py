@@ -200,8 +200,10 @@ def test_markdown_marks_missing_cells_and_reports_the_aggregate(results):
     assert "| 13000 | 4e+08 | 4e+06 | d4rl |" in off2on  # its seed 0's critics run away (_q)
     b01 = next(x for x in md.splitlines() if x.startswith("| hopper-medium-replay | UPQ b=0.1 | 3 |"))
     assert f"| 13000 | {_q(8, N_EVALS - 1):.1f} | {_q(8, N_EVALS - 1) / 100:.1f} | d4rl |" in b01
-    assert ("Tasks with results: 4 of 12; made by the current protocol: 2 (walker2d-medium, hopper-medium-replay); "
-            "comparable to the paper: 2 (walker2d-medium, hopper-medium-replay).") in md
+    assert ("Tasks with results: 4 of 12 (1 pretrained, not yet fine-tuned: halfcheetah-random); made by the "
+            "current protocol: 2 (walker2d-medium, hopper-medium-replay); comparable to the paper: 2 "
+            "(walker2d-medium, hopper-medium-replay).") in md
+    assert "(superseded): made on a dataset of an older recipe" in md  # two tasks are
     assert "| walker2d-medium-replay (superseded) | " in md and "| walker2d-medium | " in md
     assert ("Over the 2 of 12 tasks that have every method, made by the current protocol (walker2d-medium, "
             "hopper-medium-replay), 2 of them comparable") in md
