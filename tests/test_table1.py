@@ -367,6 +367,12 @@ def test_fine_tuning_whose_episodes_ran_on_across_epochs_is_superseded_where_tha
     assert "own settings for one task (`upq_jax.config.TASK_SETTINGS`" in md
     assert "walker2d-medium-replay: pretrain.seed=1" in md
     assert "TASK_SETTINGS" not in table1.to_markdown(rows, {"tasks": [], "superseded_tasks": []}, "quick")
+    assert "(superseded): made on" in md
+    fake_folder(tmp_path / "alone" / "hopper-medium-replay", "hopper-medium-replay", np.zeros((0, 4, N_EVALS)),
+                rng.uniform(500, 1500, 4), config={"finetune": {}})
+    md = table1.to_markdown(table1.collect(tmp_path / "alone", "paper")[0], {"tasks": [], "superseded_tasks": []})
+    assert "Tasks with results: 1 of 12 (1 pretrained, not yet fine-tuned: hopper-medium-replay);" in md
+    assert "(superseded)" not in md  # no task is, so no note on what it means
 
 
 def test_without_rliable_it_stops_before_running_anything(monkeypatch, tmp_path, capsys):
