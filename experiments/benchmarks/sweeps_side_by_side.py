@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import subprocess
 import sys
@@ -52,14 +51,8 @@ def worker(args) -> None:
     write_json(sync / f"result-{args.worker}.json", {"compile_and_first_s": first, "epoch_s": secs})
 
 
-def env_share(processes: int) -> str:
-    """The memory fraction each worker runs with."""
-    return bench.share_accelerator(processes, os.environ)["XLA_PYTHON_CLIENT_MEM_FRACTION"]
-
-
-def one_round(args, n: int) -> list[dict]:
-    """`n` workers at once; each one's timed epochs."""
-    env = bench.share_accelerator(args.processes)
+def one_round(args, n: int, env: dict[str, str]) -> list[dict]:
+    """`n` workers at once, each in environment `env`; each one's timed epochs."""
     with tempfile.TemporaryDirectory() as sync:
         cmd = [sys.executable, __file__, "-", "--sync", sync, "--runs", str(args.runs), "--epochs", str(args.epochs),
                "--env", args.env, "--size", str(args.size), "--steps", str(args.steps),
@@ -99,8 +92,9 @@ def main(argv=None) -> int:
     for name in ("processes", "runs", "epochs", "size", "steps"):
         if getattr(args, name) < (2 if name == "processes" else 1):
             p.error(f"--{name} must be at least {2 if name == 'processes' else 1}, got {getattr(args, name)}")
-    alone = one_round(args, 1)
-    together = one_round(args, args.processes)
+    env = bench.share_accelerator(args.processes)  # the same memory share alone and side by side
+    alone = one_round(args, 1, env)
+    together = one_round(args, args.processes, env)
     alone_s = statistics.median(alone[0]["epoch_s"])
     side_s = [statistics.median(w["epoch_s"]) for w in together]
     record = {**bench.record_header("sweeps_side_by_side"),
@@ -108,7 +102,7 @@ def main(argv=None) -> int:
               "reproduce": "python experiments/benchmarks/sweeps_side_by_side.py OUT.json " + " ".join(
                   f"--{k} {getattr(args, k)}" for k in ("processes", "runs", "epochs", "env", "size", "steps",
                                                          "episodes", "site", "ensemble") if getattr(args, k)),
-              "memory_fraction": env_share(args.processes),
+              "memory_fraction": env["XLA_PYTHON_CLIENT_MEM_FRACTION"],
               "alone": {"epoch_s": alone_s, "epochs": alone[0]["epoch_s"],
                         "compile_and_first_s": alone[0]["compile_and_first_s"]},
               "side_by_side": {"epoch_s": side_s, "epochs": [w["epoch_s"] for w in together],
