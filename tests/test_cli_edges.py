@@ -181,6 +181,9 @@ def test_a_tasks_own_preset_settings_are_its_defaults_and_an_option_overrides_th
     assert C.preset("quick", "walker2d-medium-replay")[1].seed == 0  # the paper preset's departure only
     assert C.preset("paper", "walker2d-medium-replay")[1:] != C.preset("paper")[1:]
     assert C.preset("paper", "walker2d-medium-replay")[2] == C.preset("paper")[2]
+    assert C.preset("paper", "hopper-random")[1].hidden == (256, 256, 256)  # the official CQL code's size
+    assert C.preset("paper", "hopper-medium")[1].hidden == (256, 256)
+    assert C.preset("quick", "hopper-random")[1].hidden == (128, 128)  # the paper preset's departure only
     seen = []
     monkeypatch.setattr(P, "run_all", lambda st, **kw: seen.append(st.pretrain.seed))
     monkeypatch.setattr(P, "check_data", lambda st: None)

@@ -205,6 +205,12 @@ TASK_SETTINGS: dict[tuple[str, str], dict[str, dict[str, object]]] = {
     # float16-activations); seed 1's four agents train through 1000 epochs (docs/results.md,
     # experiments/results/cql_settings/walker2d-medium-replay.json).
     ("paper", "walker2d-medium-replay"): {"pretrain": {"seed": 1}},
+    # The official CQL code's 3 x 256 networks (actor and critics; fine-tuning keeps them). At
+    # 2 x 256 an agent's Q passes the bound 75-100 epochs in, at every variant tried (seeds 0
+    # and 1, min-q-weight 10, log-std floor -5); at 3 x 256 the agents' Q on the data peaks at
+    # 99-186 and is 82-94 at epoch 200, and the ensemble returns 312-322 from epoch 100 on
+    # (docs/results.md, experiments/results/cql_settings/hopper-random.json).
+    ("paper", "hopper-random"): {"pretrain": {"hidden": (256, 256, 256)}},
 }
 """(preset, task) -> {"data" | "pretrain" | "finetune": {field: value}}: where a preset's
 defaults differ for one task"""
