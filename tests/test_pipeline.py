@@ -489,6 +489,7 @@ def test_summary_of_a_folder_with_pretraining_only(tmp_path):
     assert row["method"] == "CQL" and row["return_mean"] == 1100.0 and row["paper"] == 3142.1
     assert row["return_std"] == pytest.approx(np.std([1000.0, 1200.0], ddof=1))  # the sample std, as table1.py's
     assert P_.preset_label(s) == "paper, finetune.seeds=2"
+    assert "| 1100.0 +- 141.4 (n=2) | - | " in P_.format_table(s) and "| - | 3142.1 |" in P_.format_table(s)  # no Q / U
     short = summary(dataclasses.replace(pre, epochs=10))[0]
     assert not short["comparable"] and P_.preset_label(short) == "paper (modified)"
     # CQL at TF32 learns as at the default float16-activations (docs/performance.md); bfloat16 is another protocol

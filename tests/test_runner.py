@@ -175,6 +175,14 @@ def test_nan_stops_with_step_and_checkpoint(tmp_path):
         runner.run(_toy_loop(tmp_path, 5, poison_at=2), _init())
 
 
+def test_the_stop_names_every_non_finite_metric():
+    nan, inf = float("nan"), float("inf")
+    assert runner._nonfinite({"a": 1.0, "b": np.float32(nan), "c": [1.0, inf], "n": 3}) == "b, c"
+    many = {f"m{i}": nan for i in range(6)}
+    assert runner._nonfinite(many) == "m0, m1, m2, m3 and 2 more"
+    assert runner._nonfinite({"a": [1.0, 2.0], "steps": np.int32(5)}) is None
+
+
 def test_params_file_round_trip_and_errors(tmp_path):
     params = {"a": {"k": np.arange(6, dtype=np.float32).reshape(2, 3)}, "b": np.float32(2.0)}
     save_params(tmp_path / "p.msgpack", params, {"x": 1})

@@ -215,9 +215,10 @@ def format_table(summary: dict) -> str:
         paper = "-" if r.get("paper") is None else f"{r['paper']:.1f}"
         last10 = f"{r['last10_mean']:.1f}" if "last10_mean" in r else "-"
         spread = "" if r["return_std"] is None else f" +- {r['return_std']:.1f}"
-        critics = " / ".join(magnitude(r.get(k)) for k in ("largest_q", "largest_u"))
+        recorded = [r.get(k) for k in ("largest_q", "largest_u")]
+        critics = "-" if all(v is None for v in recorded) else " / ".join(map(magnitude, recorded))
         lines.append(f"| {r['method']} | {r['return_mean']:.1f}{spread} (n={r['n']}) | {last10} | "
-                     f"{r['score']:.1f} | {'-' if critics == '- / -' else critics} | {paper} | {r.get('note', '')} |")
+                     f"{r['score']:.1f} | {critics} | {paper} | {r.get('note', '')} |")
     if summary.get("overrides"):
         changed = ", ".join(f"{k}={v}" for k, v in summary["overrides"].items())
         lines += ["", f"Changed from the preset: {changed}."]

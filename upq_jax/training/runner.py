@@ -74,12 +74,14 @@ class EpochLoop:
     a resumed run passes the rows from its checkpoint on"""
 
 
-def _first_nonfinite(metrics: dict[str, Any]) -> str | None:
-    for k, v in metrics.items():
-        arr = np.asarray(v)
-        if arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):
-            return k
-    return None
+def _nonfinite(metrics: dict[str, Any], most: int = 4) -> str | None:
+    """The names of the metrics with a non-finite value ("a, b, c, d and 3 more"), None if none:
+    which of them went first tells a broken critic (every loss) from one bad term."""
+    bad = [k for k, v in metrics.items()
+           if (arr := np.asarray(v)).dtype.kind == "f" and not np.all(np.isfinite(arr))]
+    if not bad:
+        return None
+    return ", ".join(bad[:most]) + (f" and {len(bad) - most} more" if len(bad) > most else "")
 
 
 def _plain(values: dict[str, Any]) -> dict[str, Any]:
@@ -121,7 +123,7 @@ def run(loop: EpochLoop, state, resume: bool = False):
 
     def merge(epoch, prior):
         nonlocal dirty
-        bad = _first_nonfinite(prior)
+        bad = _nonfinite(prior)
         if bad is not None:
             raise TrainingDiverged(f"{loop.name}: non-finite {bad} in the evaluation after epoch {epoch}; "
                                    f"last checkpoint: {last_ckpt}")
@@ -156,7 +158,7 @@ def run(loop: EpochLoop, state, resume: bool = False):
         for epoch in range(start, loop.n_epochs):
             state, metrics = loop.epoch_fn(state, epoch)
             prior = metrics.pop("prior_eval", None)
-            nonfinite = _first_nonfinite(metrics if isinstance(prior, Future) else {**metrics, **(prior or {})})
+            nonfinite = _nonfinite(metrics if isinstance(prior, Future) else {**metrics, **(prior or {})})
             if nonfinite is not None:
                 bad = (f"non-finite {nonfinite}", "")
             else:
