@@ -122,6 +122,9 @@ MUTANTS = [
       "tanh_gaussian_sample(k_next, mu, std, (num_random,))", CQL),
     M("cql-without-min-q-weight", "drop", "agents/cql.py", "penalty = hparams.min_q_weight * gap  # [2]",
       "penalty = gap  # [2]", CQL),
+    M("cql-cloning-through-the-critic", "drop", "agents/cql.py",
+      "a_q = jnp.where(in_bc, jax.lax.stop_gradient(a), a)", "a_q = a",
+      ("test_cql.py::test_the_cloning_steps_actor_does_not_depend_on_the_critic",)),
     # ---- shared primitives the updates use
     M("soft-update-swapped", "swap", "optim.py", "lambda t, o: t + tau * (o - t)", "lambda t, o: o + tau * (t - o)",
       UPQ),

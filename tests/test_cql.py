@@ -145,3 +145,21 @@ def test_the_actor_clips_its_log_std_at_the_specs_floor(floor):
     np.testing.assert_array_equal(np.asarray(mu), np.tile(np.float32([0.3, -0.4]), (5, 1)))
     with pytest.raises(ValueError, match="log_std_min must be below the log std's ceiling 2.0, got 2.0"):
         AgentSpec(3, 2, log_std_min=2.0)
+
+
+def test_the_cloning_steps_actor_does_not_depend_on_the_critic():
+    """During behaviour cloning the actor's step is the same with a critic whose weights are
+    non-finite (no NaN reaches it through the unused Q term); after it the critic moves it."""
+    cfg = cql.CQLConfig(SPEC, num_random=2, bc_steps=1)
+    hp = cql.CQLHParams.create(SPEC.action_dim)
+    state, batch, key = cql.init(jax.random.key(0), cfg), batch_of(jax.random.key(1)), jax.random.key(2)
+    step = jax.jit(cql.update)
+    broken = state.replace(critic=jax.tree.map(lambda x: x * jnp.inf, state.critic))
+    other = state.replace(critic=SPEC.init_critic(jax.random.key(3)))
+    cloned = [step(s, batch, key, hp)[0].actor for s in (state, broken, other)]
+    for leaves in zip(*map(jax.tree.leaves, cloned), strict=True):
+        assert np.all(np.isfinite(leaves[1]))
+        np.testing.assert_array_equal(leaves[0], leaves[1])
+        np.testing.assert_array_equal(leaves[0], leaves[2])
+    after = [step(s.replace(step=jnp.ones((), jnp.int32)), batch, key, hp)[0].actor for s in (state, other)]
+    assert any(not np.array_equal(x, y) for x, y in zip(*map(jax.tree.leaves, after), strict=True))

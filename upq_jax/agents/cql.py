@@ -201,9 +201,13 @@ def update(
         mu2, log_std2 = spec.actor_apply(actor, jnp.concatenate([batch.obs, batch.next_obs]))
         mu_a, std_a = mu2[:b], jnp.exp(log_std2[:b])
         a, logp = tanh_gaussian_sample(k_pi, mu_a, std_a)
-        q_pi = jnp.min(spec.critic_apply(state.critic, batch.obs, a), axis=0)
-        bc_logp = tanh_gaussian_log_prob(batch.action, mu_a, std_a)
         in_bc = state.step < cfg.bc_steps
+        # while cloning, no gradient reaches the actor through the critic (a select, not a product
+        # by zero, so a non-finite critic cannot turn the cloning step into NaN; official: the
+        # cloning loss has no Q term)
+        a_q = jnp.where(in_bc, jax.lax.stop_gradient(a), a)
+        q_pi = jnp.min(spec.critic_apply(state.critic, batch.obs, a_q), axis=0)
+        bc_logp = tanh_gaussian_log_prob(batch.action, mu_a, std_a)
         loss = jnp.mean(alpha * logp - jnp.where(in_bc, bc_logp, q_pi))
         return loss, (logp, mu2, jnp.exp(log_std2))
 
