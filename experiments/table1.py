@@ -233,9 +233,7 @@ def pretraining_note(task: str, agents: np.ndarray) -> str:
 
 def task_settings_note(preset: str) -> list[str]:
     """The preset's departures for single tasks (`config.TASK_SETTINGS`), as lines of table1.md."""
-    own = [f"{task}: " + ", ".join(f"{section}.{k}={v}" for section, fields in sections.items()
-                                   for k, v in fields.items())
-           for (name, task), sections in C.TASK_SETTINGS.items() if name == preset]
+    own = C.describe_task_settings(preset)
     return ["", f"The {preset} preset's own settings for one task (`upq_jax.config.TASK_SETTINGS`, which gives "
             "the reasons): " + "; ".join(own) + "."] if own else []
 

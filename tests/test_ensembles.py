@@ -8,6 +8,7 @@ import pytest
 
 import upq_jax
 from upq_jax import cli
+from upq_jax import config as C
 from upq_jax import pipeline as P
 from upq_jax.agents import cql
 from upq_jax.networks import AgentSpec
@@ -65,7 +66,11 @@ def test_cli_tasks_lists_them_and_finetune_resolves_a_name(assets, tmp_path, mon
     assert "pretrained ensembles: none" in capsys.readouterr().out
     path = _write_ensemble(assets / "hopper-medium.msgpack")
     assert cli.main(["tasks"]) == 0
-    assert "pretrained ensembles: hopper-medium" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "pretrained ensembles: hopper-medium" in out
+    assert "hopper-random (paper): pretrain.hidden=(256, 256, 256)" in out  # config.TASK_SETTINGS
+    assert C.describe_task_settings("quick") == [] and all(
+        "(paper)" not in line for line in C.describe_task_settings("paper"))
 
     seen = {}
     monkeypatch.setattr(P, "run_all", lambda st, upto, ensemble, **kw: seen.update(upto=upto, ensemble=ensemble))

@@ -247,6 +247,8 @@ def _tasks(argv: list[str]) -> int:
     from upq_jax.pipeline.ensembles import describe_available, ensemble_dir
 
     print(f"pretrained ensembles: {describe_available()} (finetune --ensemble TASK looks in {ensemble_dir()})")
+    print("a preset's own settings for one task (upq_jax.config.TASK_SETTINGS gives the reasons): "
+          + ("; ".join(C.describe_task_settings()) or "none"))
     return 0
 
 

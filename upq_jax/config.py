@@ -216,6 +216,14 @@ TASK_SETTINGS: dict[tuple[str, str], dict[str, dict[str, object]]] = {
 defaults differ for one task"""
 
 
+def describe_task_settings(preset: str | None = None) -> list[str]:
+    """`TASK_SETTINGS` as lines "task: section.field=value, ..." (of one preset's, or of all,
+    then "task (preset): ...")."""
+    return [f"{task}{'' if preset else f' ({name})'}: "
+            + ", ".join(f"{section}.{k}={v}" for section, fields in sections.items() for k, v in fields.items())
+            for (name, task), sections in TASK_SETTINGS.items() if preset in (None, name)]
+
+
 def preset(name: str, task: str | None = None) -> tuple[DataConfig, PretrainConfig, FinetuneConfig]:
     """Default configs of a preset (for `task`, "env-kind" as `upq_jax.envs.parse_task` names it,
     with its `TASK_SETTINGS`); unknown names raise a one-line ValueError."""
