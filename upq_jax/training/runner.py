@@ -76,7 +76,7 @@ class EpochLoop:
 
 def _nonfinite(metrics: dict[str, Any], most: int = 4) -> str | None:
     """The names of the metrics with a non-finite value ("a, b, c, d and 3 more"), None if none:
-    which of them went first tells a broken critic (every loss) from one bad term."""
+    all of them, so that a critic gone non-finite (every loss with it) reads apart from one bad term."""
     bad = [k for k, v in metrics.items()
            if (arr := np.asarray(v)).dtype.kind == "f" and not np.all(np.isfinite(arr))]
     if not bad:
