@@ -80,3 +80,14 @@ def test_cli_tasks_lists_them_and_finetune_resolves_a_name(assets, tmp_path, mon
     assert cli.main(base + ["--ensemble", "walker2d-medium"]) == 2
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "walker2d-medium" in err and "tasks with one: hopper-medium" in err
+
+
+def test_an_ensemble_is_loaded_for_fine_tuning_only_on_an_env_of_its_sizes(tmp_path):
+    from upq_jax.envs import make_env
+
+    path = _write_ensemble(tmp_path / "hopper-medium.msgpack")  # 2 members, hopper's sizes
+    spec, params, n = pretrain.load_members(path, make_env("hopper-medium", "mujoco"), "hopper-medium")
+    assert (spec.obs_dim, spec.action_dim, spec.hidden, n) == (11, 3, (8, 8), 2)
+    with pytest.raises(ValueError, match=r"ensemble dims \(11, 3\) do not match walker2d-medium \(17, 6\)") as e:
+        pretrain.load_members(path, make_env("walker2d-medium", "mujoco"), "walker2d-medium")
+    assert "\n" not in str(e.value)

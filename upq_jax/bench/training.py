@@ -108,11 +108,9 @@ def finetune_inputs(runs: int, loop, env_name: str = "hopper", backend: str = "m
         agent = upq.init(jax.random.key(1), upq.UPQConfig(spec, 4))
     else:
         path = resolve_ensemble(ensemble)
-        spec, params, _ = pretrain.load_ensemble(path)
-        pretrain.check_ensemble_dims(path, spec, env, env_name)
+        spec, params, n_members = pretrain.load_members(path, env, env_name)
         spec = dataclasses.replace(spec, precision=precision)
-        agent = upq.from_members(upq.UPQConfig(spec, int(params["log_alpha"].shape[0])), params["actor"],
-                                 params["critic"])
+        agent = upq.from_members(upq.UPQConfig(spec, n_members), params["actor"], params["critic"])
     states = F.init_runs(jax.random.split(jax.random.key(2), runs), agent, offline, env, loop,
                          capacity=epochs * loop.env_steps)
     hps = pytree.stack([F.FinetuneHParams(upq.UPQHParams.create(env.action_dim, beta=0.01 * i),

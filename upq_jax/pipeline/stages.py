@@ -145,9 +145,9 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
     d, done = stage_dir(st.out, "finetune", fp, st.force, log, data, legacy)
     if done:
         return d
-    spec, params, _ = pretrain.load_ensemble(ensemble_path)
-    sw = make_sweep(st, spec, int(params["log_alpha"].shape[0]))
-    pretrain.check_ensemble_dims(ensemble_path, spec, sw.env, st.task)
+    env = make_env(st.task, cfg.backend)
+    spec, params, n_members = pretrain.load_members(ensemble_path, env, st.task)
+    sw = make_sweep(st, spec, n_members, env)
     env, spec, runs, eval_on, loop_cfg, mesh = sw.env, sw.spec, sw.runs, sw.eval_on, sw.loop, sw.mesh
     k_eval = base_keys(cfg)[1]
     offline = dataset.transitions

@@ -52,11 +52,12 @@ class Sweep:
     """the final policy's evaluation"""
 
 
-def make_sweep(st: Stages, spec: AgentSpec, n_members: int) -> Sweep:
-    """The sweep `st.finetune` asks for, of ensembles of `n_members` members of `spec`'s shape."""
+def make_sweep(st: Stages, spec: AgentSpec, n_members: int, env=None) -> Sweep:
+    """The sweep `st.finetune` asks for, of ensembles of `n_members` members of `spec`'s shape
+    (on `env`, default the task's env at the sweep's backend)."""
     cfg = st.finetune
     spec = dataclasses.replace(spec, precision=cfg.precision)
-    env = make_env(st.task, cfg.backend)
+    env = make_env(st.task, cfg.backend) if env is None else env
     runs = run_grid(cfg)
     eval_on = eval_site(cfg)
     loop = F.LoopConfig(cfg.env_steps_per_epoch, cfg.updates_per_epoch, cfg.batch_size,

@@ -134,6 +134,14 @@ def check_ensemble_dims(path: str | Path, spec: AgentSpec, env, name: str) -> No
                          f"{name} ({env.obs_dim}, {env.action_dim})")
 
 
+def load_members(path: str | Path, env, name: str) -> tuple[AgentSpec, dict, int]:
+    """An ensemble file to fine-tune on `env`: (`load_ensemble`'s spec and stacked params, the
+    number of members), its observation and action sizes checked (`check_ensemble_dims`)."""
+    spec, params, _ = load_ensemble(path)
+    check_ensemble_dims(path, spec, env, name)
+    return spec, params, int(params["log_alpha"].shape[0])
+
+
 def drop_target_critics(path: str | Path, out: str | Path | None = None, half: bool = False) -> Path:
     """Rewrite an ensemble file (in place, atomically, or to `out`) without its target critics,
     40% of it: fine-tuning starts its target critics as copies of the critics (Off2OnRL), so
