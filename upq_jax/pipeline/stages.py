@@ -148,7 +148,7 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
     env = make_env(st.task, cfg.backend)
     spec, params, n_members = pretrain.load_members(ensemble_path, env, st.task)
     sw = make_sweep(st, spec, n_members, env)
-    env, spec, runs, eval_on, loop_cfg, mesh = sw.env, sw.spec, sw.runs, sw.eval_on, sw.loop, sw.mesh
+    spec, runs, eval_on, loop_cfg, mesh = sw.spec, sw.runs, sw.eval_on, sw.loop, sw.mesh  # spec at cfg.precision
     k_eval = base_keys(cfg)[1]
     offline = dataset.transitions
     states, hps = sweep_arrays(sw, params, offline)
