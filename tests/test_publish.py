@@ -11,7 +11,7 @@ import pytest
 from cli_runs import published_run, run
 from scripts import load_script
 
-from upq_jax.checkpoint import load_params, read_jsonl, save_params
+from upq_jax.checkpoint import PACKED_MAGIC, load_params, read_jsonl, save_params
 from upq_jax.pipeline.ensembles import ENV_VAR
 from upq_jax.pipeline.publish import PublishError, packed_metrics, publish
 from upq_jax.tracking import stage_rows
@@ -110,6 +110,7 @@ def test_a_publish_that_fails_leaves_the_published_folder_and_ensemble_as_they_w
     shipped, meta = load_params(ens / "hopper-medium.msgpack")
     assert ens / "hopper-medium.msgpack" in written and "target_critic" not in shipped
     assert shipped["actor"]["w"].dtype == np.float16 and meta["dtype"] == "float16"
+    assert (ens / "hopper-medium.msgpack").read_bytes().startswith(PACKED_MAGIC)  # the shipped form
     before = {p: p.read_bytes() for p in [*pub.rglob("*"), *ens.rglob("*")] if p.is_file()}
     params["critic"]["w"][0] = 1e6  # beyond float16
     save_params(src / "pretrain" / "ensemble.msgpack", params, {"task": "hopper-medium"})

@@ -15,7 +15,15 @@ import numpy as np
 import orbax.checkpoint as ocp
 import pytest
 
-from upq_jax.checkpoint import Checkpointer, MetricsFile, load_params, read_jsonl, save_params, write_atomic
+from upq_jax.checkpoint import (
+    PACKED_MAGIC,
+    Checkpointer,
+    MetricsFile,
+    load_params,
+    read_jsonl,
+    save_params,
+    write_atomic,
+)
 from upq_jax.training import runner
 
 
@@ -194,6 +202,26 @@ def test_params_file_round_trip_and_errors(tmp_path):
     write_atomic(tmp_path / "bad.msgpack", b"\x00garbage")
     with pytest.raises(ValueError, match="not a valid upq_jax parameter file"):
         load_params(tmp_path / "bad.msgpack")
+
+
+def test_packed_params_read_back_bit_for_bit_and_smaller(tmp_path):
+    """The shipped ensembles' form: byte planes, xz (checkpoint.save_params(packed=True))."""
+    rng = np.random.default_rng(0)
+    params = {"critic": {"w": (rng.normal(size=(4, 64, 256)) * 0.05).astype(np.float16),
+                         "b": np.full((4, 256), -0.0, np.float16)},
+              "log_alpha": np.array([-1.5, np.nan, 2.0**-24, -3.0], np.float32), "n": np.int32(7)}
+    plain = save_params(tmp_path / "plain.msgpack", params, {"task": "t"})
+    packed = save_params(tmp_path / "packed.msgpack", params, {"task": "t"}, packed=True)
+    assert packed.read_bytes().startswith(PACKED_MAGIC) and not plain.read_bytes().startswith(PACKED_MAGIC)
+    assert packed.stat().st_size < 0.92 * plain.stat().st_size  # interleaved bytes: xz alone gets about 0.94
+    back, meta = load_params(packed)
+    assert meta == {"task": "t"} and jax.tree.structure(back) == jax.tree.structure(params)
+    for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(back), strict=True):
+        a, b = np.asarray(a), np.asarray(b)
+        assert (a.dtype, a.shape) == (b.dtype, b.shape) and a.tobytes() == b.tobytes()  # -0.0 and NaN too
+    write_atomic(tmp_path / "cut.msgpack", packed.read_bytes()[:-40])
+    with pytest.raises(ValueError, match="cut.msgpack: not a valid upq_jax parameter file"):
+        load_params(tmp_path / "cut.msgpack")
 
 
 def test_metrics_file_equals_a_full_rewrite_as_rows_grow_and_merge(tmp_path):

@@ -16,6 +16,7 @@ from __future__ import annotations
 import contextlib
 import gzip
 import json
+import lzma
 import os
 import signal
 import tempfile
@@ -27,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
-from flax import serialization
+from flax import serialization, traverse_util
 
 
 def _is_key(x) -> bool:
@@ -229,17 +230,49 @@ def to_float32(params):
     return jax.tree.map(lambda x: np.asarray(x, np.float32), params)
 
 
-def save_params(path: str | os.PathLike, params, meta: dict[str, Any]) -> Path:
-    """One self-describing msgpack file: parameters (a nested dict of arrays) and JSON metadata."""
-    tree = {"meta": json.dumps(meta, default=_jsonable), "params": jax.tree.map(np.asarray, params)}
-    return write_atomic(path, serialization.msgpack_serialize(tree))
+PACKED_MAGIC = b"upq_jax params, byte planes, xz\n"
+"""The first bytes of a packed parameter file (`save_params` with ``packed=True``)."""
+
+
+def _byte_planes(x: np.ndarray) -> np.ndarray:
+    """[itemsize, size] uint8: row k holds byte k of every element. A float16 weight's high byte
+    (sign, exponent, two mantissa bits) is far more regular than its low one, so grouping the
+    bytes lets xz pack the file to about 87% where the interleaved bytes give 94%."""
+    x = np.ascontiguousarray(x)
+    return np.ascontiguousarray(x.reshape(-1).view(np.uint8).reshape(-1, x.dtype.itemsize).T)
+
+
+def _from_byte_planes(planes: np.ndarray, dtype: str, shape: list[int]) -> np.ndarray:
+    return np.ascontiguousarray(np.asarray(planes, np.uint8).T).view(np.dtype(dtype)).reshape(shape)
+
+
+def save_params(path: str | os.PathLike, params, meta: dict[str, Any], packed: bool = False) -> Path:
+    """One self-describing file: parameters (a nested dict of arrays) and JSON metadata, as
+    msgpack. packed: each array's bytes grouped by position in its element, the whole
+    xz-compressed behind `PACKED_MAGIC` (the shipped ensembles' form: 13% smaller for float16
+    weights; the arrays read back bit for bit). `load_params` reads either."""
+    meta_text = json.dumps(meta, default=_jsonable)
+    params = jax.tree.map(np.asarray, params)
+    if not packed:
+        return write_atomic(path, serialization.msgpack_serialize({"meta": meta_text, "params": params}))
+    flat = traverse_util.flatten_dict(params, sep="/")
+    tree = {"meta": meta_text, "layout": json.dumps({k: [v.dtype.str, list(v.shape)] for k, v in flat.items()}),
+            "planes": {k: _byte_planes(v) for k, v in flat.items()}}
+    blob = lzma.compress(serialization.msgpack_serialize(tree), preset=9 | lzma.PRESET_EXTREME)
+    return write_atomic(path, PACKED_MAGIC + blob)
 
 
 def load_params(path: str | os.PathLike) -> tuple[dict, dict[str, Any]]:
-    """Inverse of `save_params`: (params as numpy arrays, metadata). One-line error if unreadable."""
+    """Inverse of `save_params` (either form): (params as numpy arrays, metadata). One-line error if unreadable."""
     path = Path(path)
     try:
-        tree = serialization.msgpack_restore(path.read_bytes())
+        data = path.read_bytes()
+        if data.startswith(PACKED_MAGIC):
+            tree = serialization.msgpack_restore(lzma.decompress(data[len(PACKED_MAGIC):]))
+            layout = json.loads(tree["layout"])
+            flat = {k: _from_byte_planes(tree["planes"][k], *layout[k]) for k in layout}
+            return traverse_util.unflatten_dict(flat, sep="/"), json.loads(tree["meta"])
+        tree = serialization.msgpack_restore(data)
         return tree["params"], json.loads(tree["meta"])
     except FileNotFoundError:
         raise FileNotFoundError(f"{path}: no such parameter file") from None

@@ -17,13 +17,13 @@ What ``dest`` gets from ``src``:
   the same evaluations from ``finetune/metrics.jsonl.gz``).
 
 ``<ensembles>/<task>.msgpack`` gets the ensemble without its target critics, in float16
-(`upq_jax.training.pretrain.drop_target_critics`): about 1.7 MB for 4 agents, half of float32, so
-that the 12 tasks' ensembles fit the repository. Fine-tuning from it starts from weights rounded to
-within 2^-11 of each value (2^-25 below 2^-14), so it is not bit-identical to the run of the
-folder; its metadata keeps the float32 file's sha256, and ``dest/pretrain/ensemble.json`` names
-the file and its own sha256, so that the pretraining can be taken up again from the two
-(`upq_jax.pipeline.restore`). A folder whose pretraining was itself restored from that same file
-leaves the file as it is.
+(`upq_jax.training.pretrain.drop_target_critics`), packed (`upq_jax.checkpoint.save_params`):
+about 1.5 MB for 4 agents at 2 x 256, 43% of float32, so that the 12 tasks' ensembles fit the
+repository. Fine-tuning from it starts from weights rounded to within 2^-11 of each value
+(2^-25 below 2^-14), so it is not bit-identical to the run of the folder; its metadata keeps
+the float32 file's sha256, and ``dest/pretrain/ensemble.json`` names the file and its own sha256,
+so that the pretraining can be taken up again from the two (`upq_jax.pipeline.restore`). A folder
+whose pretraining was itself restored from that same file leaves the file as it is.
 
 Only finished stages are published (a stage folder without ``done.json`` is an error), and an
 existing ``dest`` or ensemble file is replaced only with ``force``. Both are written beside

@@ -146,8 +146,9 @@ def drop_target_critics(path: str | Path, out: str | Path | None = None, half: b
     """Rewrite an ensemble file (in place, atomically, or to `out`) without its target critics,
     40% of it: fine-tuning starts its target critics as copies of the critics (Off2OnRL), so
     such a file fine-tunes exactly as the full one does. half: store the parameters as float16
-    (half the size again; each value rounded to within 2^-11 of itself, or 2^-25 below 2^-14), as the shipped
-    ensembles are (`upq_jax.pipeline.ensembles`); the metadata keeps the source file's sha256."""
+    (half the size again; each value rounded to within 2^-11 of itself, or 2^-25 below 2^-14), in
+    the packed form (`upq_jax.checkpoint.save_params`: 13% smaller again), as the shipped ensembles
+    are (`upq_jax.pipeline.ensembles`); the metadata keeps the source file's sha256."""
     path = Path(path)
     params, meta = load_params(path)
     params.pop("target_critic", None)
@@ -155,4 +156,4 @@ def drop_target_critics(path: str | Path, out: str | Path | None = None, half: b
     if half:
         params = to_float16(params, str(path))
         meta |= {"dtype": "float16", "source_sha256": file_sha256(path)}
-    return save_params(out or path, params, meta)
+    return save_params(out or path, params, meta, packed=half)
