@@ -43,8 +43,8 @@ the pipeline's default layout) and writes into --out (default experiments/result
   epoch mean of the ensemble's Q on the training batches and of U, the disagreement of the
   members' target Q: `report.critic_extremes`; a run whose critics run away shows there, where
   its final return may not), the dataset's source, whether
-  the folder is comparable to the paper (the paper preset, unchanged but for seeds and betas, on
-  D4RL's data: `upq_jax.pipeline.report.comparable`), its
+  the folder is comparable to the paper (the paper preset, unchanged but for seeds and betas and
+  CQL's precision between those that learn the same, on D4RL's data: `upq_jax.pipeline.report.comparable`), its
   ``protocol`` ("current", or "superseded: " and why: a dataset of an older recipe or CQL's older
   estimator, `upq_jax.pipeline.report.superseded`; for the fine-tuning cells also episodes that
   ran on across epochs, `finetune_superseded`) and the device that ran it. The CQL row is
@@ -323,11 +323,10 @@ def to_markdown(rows: list[dict], agg: dict, preset: str = "paper") -> str:
                   "kept until the task is made again, and left out of the aggregate."]
     lines += [*task_settings_note(preset), "", "## Every cell", "",
               f"last {LAST_EVALS}: each seed's mean of its last {LAST_EVALS} evaluations, averaged over seeds; "
-              "normalised: "
-              "D4RL score of the final mean; comparable: the paper preset, unchanged but for seeds and betas, "
-              "on D4RL's data; largest Q / U: over the runs' fine-tuning epochs, the largest epoch mean of the "
-              "ensemble's Q on the training batches and of U, the disagreement of the members' target Q (Eq. 3), "
-              "where a run's critics running away show.", "",
+              "normalised: D4RL score of the final mean; comparable: the paper preset, unchanged but for seeds, "
+              "betas and CQL's precision, on D4RL's data; largest Q / U: over the runs' fine-tuning epochs, "
+              "the largest epoch mean of the ensemble's Q on the training batches and of U, the disagreement of "
+              "the members' target Q (Eq. 3), where a run's critics running away show.", "",
               "| task | method | seeds | final return | last 10 | normalised | paper | paper normalised | "
               "online env steps | largest Q | largest U | data | comparable | protocol | device |", "|" + "---|" * 15]
     for r in rows:

@@ -497,6 +497,8 @@ def test_summary_of_a_folder_with_pretraining_only(tmp_path):
     tf32 = summary(dataclasses.replace(pre, precision=other))[0]
     assert tf32["comparable"] and P_.preset_label(tf32) == f"paper, pretrain.precision={other}, finetune.seeds=2"
     assert not summary(dataclasses.replace(pre, precision="bfloat16-activations"))[0]["comparable"]
+    seed2 = summary(dataclasses.replace(pre, seed=2))[0]  # another draw of the pretraining: the same protocol
+    assert seed2["comparable"] and P_.preset_label(seed2) == "paper, pretrain.seed=2, finetune.seeds=2"
     summary(pre)  # config.json back to 1000 pretraining epochs
     (out / "pretrain" / "devices.json").write_text(json.dumps(
         [{"device": "H100", "first_epoch": 1}, {"device": "H200", "first_epoch": 621}]))

@@ -84,13 +84,15 @@ def test_a_published_pretraining_at_its_tasks_own_preset_settings_is_taken_up(mo
     own = json.loads(json.dumps(C.to_dict(C.preset("paper", task)[1])))  # pretrain.seed 1 (config.TASK_SETTINGS)
     calls = []
     monkeypatch.setattr(table1.subprocess, "call", lambda cmd, env=None: calls.append(cmd) or 1)
-    for seed, taken in ((1, ["--pretrained-from", str(root / task)]), (0, None)):
-        fake_folder(root / task, task, np.zeros((0, 4, N_EVALS)), np.ones(4),
-                    config={"pretrain": {**own, "seed": seed}})
+    taken = ["--pretrained-from", str(root / task)]
+    for change, options in (({"seed": 1}, taken),  # the task's own preset seed: no option
+                            ({"seed": 0}, [*taken, "--pretrain.seed", "0"]),  # another draw: the same protocol
+                            ({"epochs": 5}, None)):  # another pretraining: run it
+        fake_folder(root / task, task, np.zeros((0, 4, N_EVALS)), np.ones(4), config={"pretrain": {**own, **change}})
         _write(root / task / "pretrain" / "ensemble.json", {"file": f"{task}.msgpack", "sha256": "s"})
         calls.clear()
         table1.run_missing([task], root, tmp_path / "work", ens, "paper", 4, BETAS, [])
-        assert (calls[0][-2:] == taken) if taken else ("--pretrained-from" not in calls[0]), seed
+        assert (calls[0][-len(options):] == options) if options else ("--pretrained-from" not in calls[0]), change
 
 
 def _q(run, epoch):
