@@ -13,7 +13,8 @@ time-slices between them), and keeps going when one stops (a diverging critic st
 folders that exist already (finished or stopped). Either way OUT.json holds, per variant: its
 options, how it ended (the error line of a stopped run), the epochs it finished, each agent's
 mean Q on the data's actions every 10th epoch and at its last epoch, each agent's largest |Q|,
-the evaluations' returns (agents and ensemble), the bound the pretraining checks Q against
+the evaluations' returns (agents and ensemble), the median wall time of an epoch (of variants run
+at once: each with its share of the machine), the bound the pretraining checks Q against
 (`upq_jax.training.pretrain.q_bound` on the dataset's rewards, where the dataset file is at hand)
 and which machine and commit ran it (the folder's ``pretrain/devices.json``).
 """
@@ -52,6 +53,8 @@ def summarise(folder: Path, dataset: Path | None = None) -> dict:
                     for r in rows if "return_ensemble" in r},
         "devices": json.loads((folder / "pretrain" / "devices.json").read_text())
         if (folder / "pretrain" / "devices.json").is_file() else None,
+        # wall time per epoch after the first (which compiles); variants run at once share the machine
+        "epoch_s_median": float(np.median(np.diff([r["wall_s"] for r in rows]))) if len(rows) > 2 else None,
     }
     cfg_path, info_path = folder / "config.json", folder / "dataset.json"
     if cfg_path.is_file():

@@ -27,6 +27,7 @@ def test_existing_folders_are_summarised_per_agent_with_the_bound_of_their_data(
     assert rec["bench"] == "cql_settings" and rec["summarised_from_folders"] and rec["ran_on"] == "here"
     v, rows = rec["variants"]["a"], read_jsonl(folder / "pretrain" / "metrics.jsonl")
     assert v["epochs_done"] == rows[-1]["epoch"] == 2
+    assert v["epoch_s_median"] is None  # two epochs: only the first, compiling one, to time
     q = np.array([r["q_data"] for r in rows])
     np.testing.assert_allclose(v["q_data_absmax"], np.abs(q).max(axis=0))
     assert v["q_data_every10"] == {"2": rows[-1]["q_data"]}  # the last epoch's, as no 10th came
@@ -82,3 +83,10 @@ def test_the_dataset_is_made_once_before_the_variants_unless_each_names_its_own(
     calls.clear()
     settings.run_variants("hopper-medium", "test", 2, {"c": ["--data.dataset", "x.hdf5"]}, tmp_path)
     assert calls == []
+
+
+def test_an_epochs_wall_time_leaves_out_the_first_compiling_one(tmp_path):
+    rows = [{"epoch": e, "q_data": [1.0, 2.0], "wall_s": w} for e, w in ((1, 30.0), (2, 31.0), (3, 31.5), (4, 32.5))]
+    (tmp_path / "pretrain").mkdir()
+    (tmp_path / "pretrain" / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert settings.summarise(tmp_path)["epoch_s_median"] == 1.0  # epochs 2-4: 1.0, 0.5, 1.0
