@@ -43,8 +43,9 @@ the pipeline's default layout) and writes into --out (default experiments/result
   epoch mean of the ensemble's Q on the training batches and of U, the disagreement of the
   members' target Q: `report.critic_extremes`; a run whose critics run away shows there, where
   its final return may not), the dataset's source, whether
-  the folder is comparable to the paper (the paper preset, unchanged but for seeds and betas and
-  CQL's precision between those that learn the same, on D4RL's data: `upq_jax.pipeline.report.comparable`), its
+  the folder is comparable to the paper (the paper preset, unchanged but for seeds, betas and
+  CQL's precision between those that learn the same, on D4RL's data:
+  `upq_jax.pipeline.report.comparable`), its
   ``protocol`` ("current", or "superseded: " and why: a dataset of an older recipe or CQL's older
   estimator, `upq_jax.pipeline.report.superseded`; for the fine-tuning cells also episodes that
   ran on across epochs, `finetune_superseded`) and the device that ran it. The CQL row is
