@@ -3,6 +3,7 @@ calls the executables compiled from the arrays' shapes, and its rows are those o
 compiles at the first epoch."""
 
 import collections
+import dataclasses
 import json
 import subprocess
 import sys
@@ -107,15 +108,26 @@ def test_the_stage_calls_the_programs_compiled_ahead(tmp_path, monkeypatch):
     dataset, info = stage_data(st, log=lambda *a: None)
     agents = P.init_agents(jax.random.key(0), cql.CQLConfig(AgentSpec(11, 3, pre.hidden)), pre.n_agents)
     ens = P.save_ensemble(tmp_path / "ens.msgpack", agents, {"task": "hopper-medium"})
-    ahead = Future()
     loop = F.LoopConfig(fine.env_steps_per_epoch, eval_episodes=fine.eval_episodes)
-    ahead.set_result(({"train_eval_fn": counted("ahead train_eval_fn", stand_in_epoch(loop, evaluate=True)),
-                       "eval_fn": counted("ahead eval_fn", eval_fn(fine.final_eval_episodes))}, 12.5))
+    spec = dataclasses.replace(AgentSpec(11, 3, pre.hidden), precision=fine.precision)  # the sweep's
+
+    def ahead_for(spec):
+        ahead = Future()
+        ahead.set_result(({"spec": spec,
+                           "train_eval_fn": counted("ahead train_eval_fn", stand_in_epoch(loop, evaluate=True)),
+                           "eval_fn": counted("ahead eval_fn", eval_fn(fine.final_eval_episodes))}, 12.5))
+        return ahead
+
     calls.clear()
     lines = []
-    stages.stage_finetune(st, dataset, info, ens, log=lines.append, ahead=ahead)
+    stages.stage_finetune(st, dataset, info, ens, log=lines.append, ahead=ahead_for(spec))
     assert any(line.startswith("[finetune] programs compiled ahead in 12.5 s (waited 0.") for line in lines), lines
     assert calls["ahead train_eval_fn"] == fine.epochs and calls["ahead eval_fn"] == 1, calls
+    # programs compiled for other agents (here: other observation constants, compiled into them) are not used
+    other = dataclasses.replace(spec, obs_mean=(0.0,) * 11, obs_std=(2.0,) * 11)
+    assert compile_ahead.result(ahead_for(other), lines.append, spec) == {}
+    assert "for other agents than the ensemble's" in lines[-1]
+    assert compile_ahead.result(ahead_for(spec), lines.append, spec)["spec"] == spec
     assert not any(name.startswith("jitted") for name in calls), calls
 
 
@@ -132,7 +144,7 @@ def test_the_stage_runs_the_programs_compiled_ahead_and_writes_the_same_rows(tmp
 
             return call
 
-        return {name: counted(name, ex) for name, ex in real(st, dataset).items()}
+        return {name: ex if name == "spec" else counted(name, ex) for name, ex in real(st, dataset).items()}
 
     monkeypatch.setattr(compile_ahead, "compile_programs", counting)
     data = write_random_hopper(tmp_path / "hopper_medium-v2.hdf5")

@@ -163,3 +163,28 @@ def test_the_cloning_steps_actor_does_not_depend_on_the_critic():
         np.testing.assert_array_equal(leaves[0], leaves[2])
     after = [step(s.replace(step=jnp.ones((), jnp.int32)), batch, key, hp)[0].actor for s in (state, other)]
     assert any(not np.array_equal(x, y) for x, y in zip(*map(jax.tree.leaves, after), strict=True))
+
+
+def test_normalised_agents_see_the_observation_less_its_mean_over_its_std():
+    """AgentSpec.obs_mean / obs_std (CORL's state normalisation): the actor and both critics of
+    a normalised spec on obs are the plain spec's networks on (obs - mean) / std, the same
+    parameters (numpy reference)."""
+    mean, std = (0.5, -1.0, 2.0, 0.0), (2.0, 0.5, 1.0, 4.0)
+    norm = AgentSpec(4, 2, (16, 16), obs_mean=mean, obs_std=std)
+    k = jax.random.split(jax.random.key(0), 4)
+    actor, critic = SPEC.init_actor(k[0]), SPEC.init_critic(k[1])
+    obs, act = jax.random.normal(k[2], (7, 4)) * 3, jnp.tanh(jax.random.normal(k[3], (7, 2)))
+    seen = jnp.asarray((np.asarray(obs) - np.array(mean)) / np.array(std), jnp.float32)
+    for got, want in ((norm.actor_apply(actor, obs), SPEC.actor_apply(actor, seen)),
+                      (norm.critic_apply(critic, obs, act), SPEC.critic_apply(critic, seen, act)),
+                      (norm.critic_apply(critic, obs, act, copy_input=True), SPEC.critic_apply(critic, seen, act))):
+        for g, w in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+            np.testing.assert_allclose(np.asarray(g), np.asarray(w), rtol=1e-5, atol=1e-6)
+    assert jax.tree.structure(norm.init_actor(k[0])) == jax.tree.structure(actor)  # no new parameters
+    assert hash(norm) != hash(SPEC) and norm.obs_mean == mean  # static: compiled into its programs
+    with pytest.raises(ValueError, match="needs both obs_mean and obs_std, or neither"):
+        AgentSpec(4, 2, obs_mean=mean)
+    with pytest.raises(ValueError, match="obs_dim = 4 values each, got 3 and 4"):
+        AgentSpec(4, 2, obs_mean=mean[:3], obs_std=std)
+    with pytest.raises(ValueError, match="obs_std must be positive and finite"):
+        AgentSpec(4, 2, obs_mean=mean, obs_std=(1.0, 0.0, 1.0, 1.0))

@@ -16,6 +16,7 @@ from cli_runs import interrupt_then_resume, run, stand_in_epoch, write_random_ho
 from scripts import ROOT
 
 from upq_jax.checkpoint import Checkpointer
+from upq_jax.config import PretrainConfig
 from upq_jax.pipeline import folder as results_folder
 from upq_jax.pipeline import placement
 from upq_jax.training import pretrain as P
@@ -648,3 +649,22 @@ def test_pretraining_trains_its_actors_with_the_log_std_floor_asked_for(tmp_path
     rc, cap = run(base[:-1] + ["2", "--out", str(tmp_path / "bad")], capsys)
     assert rc == 2
     assert cap.err.strip() == "error: --pretrain.log-std-min must be below 2 (the log std's ceiling), got 2.0"
+
+
+def test_pretraining_with_normalised_observations_ships_its_constants_to_fine_tuning(tmp_path, hopper_file, capsys):
+    """--pretrain.normalize-obs: the ensemble's metadata holds the dataset's observation mean and
+    std (+ 1e-3), and the spec fine-tuning loads from it normalises with them."""
+    import h5py
+
+    base = ["pretrain", "--task", "hopper-medium", "--preset", "test", "--data.dataset", str(hopper_file),
+            "--no-progress"]
+    rc, cap = run(base + ["--pretrain.normalize-obs", "--out", str(tmp_path / "r")], capsys)
+    assert rc == 0, cap.err
+    spec, _, meta = P.load_ensemble(tmp_path / "r" / "pretrain" / "ensemble.msgpack")
+    with h5py.File(hopper_file) as f:
+        keep = ~np.asarray(f["timeouts"], bool)  # the rows the dataset keeps (time-outs dropped)
+        obs = np.asarray(f["observations"], np.float64)[keep]
+    np.testing.assert_allclose(meta["obs_mean"], obs.mean(axis=0), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(meta["obs_std"], obs.std(axis=0) + 1e-3, rtol=1e-5)
+    assert spec.obs_mean == tuple(meta["obs_mean"]) and spec.obs_std == tuple(meta["obs_std"])
+    assert PretrainConfig().normalize_obs is False  # the references' CQL: none

@@ -101,6 +101,10 @@ class PretrainConfig:
     log_std_min: float = -20.0
     """floor of the actor's log std: -20 as rlkit's SAC, CORL and young-geng's JAX CQL (and
     Off2OnRL's fine-tuning); the official CQL code's actor floors it at -5"""
+    normalize_obs: bool = False
+    """the networks see the observations less the dataset's mean, over its std + 1e-3 (CORL's
+    state normalisation; the official CQL code and Off2OnRL have none); the ensemble keeps the
+    two, so fine-tuning normalises alike (`upq_jax.networks.AgentSpec`)"""
     precision: Precision = "float16-activations"
     """matmul precision of the networks: float16-activations (float16 products and hidden
     layers, float32 accumulation, output layer, parameters and optimiser states: TF32's rounding
@@ -312,10 +316,12 @@ UNHASHED = ("eval_on", "ckpt_every", "q_limit")
 """fields that change neither the learning nor any stored result's meaning: a stage resumes
 under a new value (the fingerprint ignores them)"""
 
-HASHED_UNLESS_AS_BEFORE = {"schedule": "sequential", "reset_each_epoch": False, "log_std_min": -20.0}
+HASHED_UNLESS_AS_BEFORE = {"schedule": "sequential", "reset_each_epoch": False, "log_std_min": -20.0,
+                           "normalize_obs": False}
 """fields added after stages existed -> the behaviour those stages had: hashed only where they
 differ from it, so a stage made before keeps its fingerprint (the schedule changes what a
-checkpoint holds, reset_each_epoch what a run collects, log_std_min what CQL's actor samples); a
+checkpoint holds, reset_each_epoch what a run collects, log_std_min what CQL's actor samples,
+normalize_obs what the networks see); a
 config.json without one of them had its value"""
 
 

@@ -275,13 +275,18 @@ class AgentSpec:
     """Static description of one actor-critic agent (hashable; safe as a static jit argument).
     `precision` is the matmul precision of its networks (module docstring); the parameters are
     the same in every precision. `log_std_min` is the floor of the actor's log std (rlkit's SAC,
-    Off2OnRL's: -20; the official CQL code's actor: -5); the parameters are the same for any."""
+    Off2OnRL's: -20; the official CQL code's actor: -5); the parameters are the same for any.
+    `obs_mean` / `obs_std` (both or neither, one value per observation dimension): the actor and
+    the critics see ``(obs - obs_mean) / obs_std`` (CORL's state normalisation; the constants
+    are part of the agent, not parameters, so a fine-tuned ensemble keeps its pretraining's)."""
 
     obs_dim: int
     action_dim: int
     hidden: tuple[int, ...] = (256, 256)
     precision: Precision = "default"
     log_std_min: float = LOG_STD_MIN
+    obs_mean: tuple[float, ...] | None = None
+    obs_std: tuple[float, ...] | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "hidden", validate_dims("AgentSpec", self.obs_dim, self.action_dim, self.hidden))
@@ -289,6 +294,23 @@ class AgentSpec:
         if not self.log_std_min < LOG_STD_MAX:
             raise ValueError(f"AgentSpec.log_std_min must be below the log std's ceiling {LOG_STD_MAX}, "
                              f"got {self.log_std_min}")
+        if (self.obs_mean is None) != (self.obs_std is None):
+            raise ValueError("AgentSpec needs both obs_mean and obs_std, or neither")
+        if self.obs_mean is not None:
+            mean, std = tuple(float(x) for x in self.obs_mean), tuple(float(x) for x in self.obs_std)
+            if not len(mean) == len(std) == self.obs_dim:
+                raise ValueError(f"AgentSpec.obs_mean and obs_std need obs_dim = {self.obs_dim} values each, "
+                                 f"got {len(mean)} and {len(std)}")
+            if not all(s > 0 and s < float("inf") for s in std) or not all(abs(m) < float("inf") for m in mean):
+                raise ValueError("AgentSpec.obs_std must be positive and finite and obs_mean finite")
+            object.__setattr__(self, "obs_mean", mean)
+            object.__setattr__(self, "obs_std", std)
+
+    def normalize(self, obs: jax.Array) -> jax.Array:
+        """What the networks see of `obs` [..., obs_dim]: itself, or ``(obs - obs_mean) / obs_std``."""
+        if self.obs_mean is None:
+            return obs
+        return (obs - jnp.asarray(self.obs_mean, obs.dtype)) / jnp.asarray(self.obs_std, obs.dtype)
 
     @property
     def actor(self) -> Actor:
@@ -307,8 +329,9 @@ class AgentSpec:
         )["params"]
 
     def actor_apply(self, params, obs: jax.Array) -> tuple[jax.Array, jax.Array]:
-        return self.actor.apply({"params": params}, obs)
+        return self.actor.apply({"params": params}, self.normalize(obs))
 
     def critic_apply(self, params, obs: jax.Array, action: jax.Array, copy_input: bool = False) -> jax.Array:
         """q [2, ...]; `copy_input` pays off for many rows (see `TwinCritic`)."""
-        return TwinCritic(self.hidden, copy_input, self.precision).apply({"params": params}, obs, action)
+        return TwinCritic(self.hidden, copy_input, self.precision).apply({"params": params}, self.normalize(obs),
+                                                                         action)

@@ -26,6 +26,7 @@ from upq_jax.networks import AgentSpec
 from upq_jax.pipeline.folder import Log
 from upq_jax.pipeline.settings import Stages
 from upq_jax.pipeline.sweep import make_sweep, run_grid, sweep_arrays
+from upq_jax.training import pretrain
 from upq_jax.training.sharding import default_mesh
 
 
@@ -63,16 +64,19 @@ def start(st: Stages, dataset: Dataset) -> Future | None:
 
 def compile_programs(st: Stages, dataset: Dataset) -> dict:
     """{"train_fn" | "train_eval_fn" | "eval_fn": the compiled executable} of the programs the
-    sweep will call (`sweep.make_sweep`), for an ensemble of `st.pretrain`'s shape."""
+    sweep will call (`sweep.make_sweep`), for an ensemble of `st.pretrain`'s shape, and "spec":
+    the agents' spec they compute with."""
     pre, cfg = st.pretrain, st.finetune
     obs_dim, action_dim = env_dims(st.task)
     spec = AgentSpec(obs_dim, action_dim, tuple(pre.hidden))
+    if pre.normalize_obs:  # as the pretrained ensemble's will be (`load_ensemble`)
+        spec = pretrain.obs_normalization(dataset, spec)
     sw = make_sweep(st, spec, pre.n_agents)
     offline = dataset.transitions
     states, hps = jax.eval_shape(lambda p: sweep_arrays(sw, p, offline), ensemble_shapes(spec, pre.n_agents))
     runs = len(sw.runs)
     keys = jax.ShapeDtypeStruct((runs,), jax.random.key(0).dtype)
-    out = {"eval_fn": sw.eval_fn.lower(states.agent.actor, keys).compile()}
+    out = {"spec": sw.spec, "eval_fn": sw.eval_fn.lower(states.agent.actor, keys).compile()}
     if sw.eval_on == "host" or cfg.eval_every > 1:
         out["train_fn"] = sw.train_fn.lower(states, hps, offline, cfg.first_epoch_multiplier).compile()
     if sw.eval_on != "host":
@@ -88,9 +92,10 @@ def ensemble_shapes(spec: AgentSpec, n_members: int) -> dict:
                           keys)
 
 
-def result(ahead: Future | None, log: Log = print) -> dict:
+def result(ahead: Future | None, log: Log = print, spec: AgentSpec | None = None) -> dict:
     """The compiled programs of `start`, the compile's time and the wait for it logged ({}
-    without; a compile that failed is logged and left to the jitted functions)."""
+    without; a compile that failed, or one for other agents than `spec`, is logged and left to
+    the jitted functions: a spec's constants are compiled into its programs)."""
     if ahead is None:
         return {}
     try:
@@ -98,6 +103,10 @@ def result(ahead: Future | None, log: Log = print) -> dict:
         programs, seconds = ahead.result()
         log(f"[finetune] programs compiled ahead in {seconds:.1f} s (waited {time.perf_counter() - t0:.1f} s "
             "for them here)")
+        if spec is not None and programs.get("spec") != spec:
+            log("[finetune] the programs compiled ahead are for other agents than the ensemble's; compiling "
+                "at the first epoch")
+            return {}
         return programs
     except Exception as e:  # noqa: BLE001 - the jitted functions compile as they would have
         log(f"[finetune] compiling ahead failed ({type(e).__name__}: {e}); compiling at the first epoch")

@@ -60,6 +60,8 @@ def stage_pretrain(st: Stages, dataset: Dataset, info: DatasetInfo, log: Log = p
         return ens_path
     env = make_env(st.task, cfg.backend)
     spec = AgentSpec(env.obs_dim, env.action_dim, cfg.hidden, cfg.precision, cfg.log_std_min)
+    if cfg.normalize_obs:
+        spec = pretrain.obs_normalization(dataset, spec)
     ccfg = cql.CQLConfig(spec, cfg.num_random, cfg.with_lagrange, cfg.deterministic_backup,
                          cfg.next_actions_at, cfg.bc_steps)
     hp = cql.CQLHParams.create(env.action_dim, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr,
@@ -157,7 +159,7 @@ def stage_finetune(st: Stages, dataset: Dataset, info: DatasetInfo, ensemble_pat
     if staggered:
         stagger.check_runs(len(runs), mesh)
         states = stagger.split(states)
-    compiled = compile_ahead.result(ahead, log)
+    compiled = compile_ahead.result(ahead, log, spec)
     train_fn = compile_ahead.prefer(compiled.get("train_fn"), sw.train_fn)
     train_eval_fn = compile_ahead.prefer(compiled.get("train_eval_fn"), sw.train_eval_fn)
     eval_fn = compile_ahead.prefer(compiled.get("eval_fn"), sw.eval_fn)

@@ -7,6 +7,7 @@ what fine-tuning loads: stacked member parameters ``[N, ...]``.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from pathlib import Path
 
@@ -50,6 +51,17 @@ def make_epoch_fn(steps: int, batch_size: int, mesh=None, unroll: int | None = N
     if mesh is not None:
         fn = shard_runs(fn, mesh, (True, True, False, False), n_out=2)
     return jax.jit(fn)
+
+
+OBS_STD_EPS = 1e-3
+"""added to the observations' std for `obs_normalization` (CORL's)"""
+
+
+def obs_normalization(dataset: Dataset, spec: AgentSpec) -> AgentSpec:
+    """`spec` with the dataset's observation mean and std (+ `OBS_STD_EPS`) as its normalisation
+    (`AgentSpec.obs_mean` / `obs_std`: `PretrainConfig.normalize_obs`)."""
+    obs = np.asarray(dataset.transitions.obs, np.float64)
+    return dataclasses.replace(spec, obs_mean=tuple(obs.mean(axis=0)), obs_std=tuple(obs.std(axis=0) + OBS_STD_EPS))
 
 
 def q_bound(rewards, gamma: float, limit: float) -> float:
@@ -109,6 +121,8 @@ def save_ensemble(path: str | Path, states: cql.CQLState, meta: dict) -> Path:
     meta = {**meta, "obs_dim": spec.obs_dim, "action_dim": spec.action_dim,
             "hidden": list(spec.hidden), "n_members": int(states.log_alpha.shape[0]),
             "log_std_min": spec.log_std_min}
+    if spec.obs_mean is not None:  # what the networks were trained to see (`AgentSpec.normalize`)
+        meta |= {"obs_mean": list(spec.obs_mean), "obs_std": list(spec.obs_std)}
     return save_params(path, params, meta)
 
 
@@ -122,7 +136,8 @@ def load_ensemble(path: str | Path) -> tuple[AgentSpec, dict, dict]:
         raise ValueError(f"{path}: not a pretrained ensemble (missing {sorted(missing)})")
     if "target_critic" not in params:
         params["target_critic"] = jax.tree.map(lambda x: x.copy(), params["critic"])
-    spec = AgentSpec(int(meta["obs_dim"]), int(meta["action_dim"]), tuple(meta["hidden"]))
+    spec = AgentSpec(int(meta["obs_dim"]), int(meta["action_dim"]), tuple(meta["hidden"]),
+                     obs_mean=meta.get("obs_mean"), obs_std=meta.get("obs_std"))
     return spec, jax.tree.map(jnp.asarray, params), meta
 
 
