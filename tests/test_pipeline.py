@@ -16,7 +16,6 @@ from cli_runs import interrupt_then_resume, run, stand_in_epoch, write_random_ho
 from scripts import ROOT
 
 from upq_jax.checkpoint import Checkpointer
-from upq_jax.config import PretrainConfig
 from upq_jax.pipeline import folder as results_folder
 from upq_jax.pipeline import placement
 from upq_jax.training import pretrain as P
@@ -654,7 +653,11 @@ def test_pretraining_trains_its_actors_with_the_log_std_floor_asked_for(tmp_path
 def test_pretraining_with_normalised_observations_ships_its_constants_to_fine_tuning(tmp_path, hopper_file, capsys):
     """--pretrain.normalize-obs: the ensemble's metadata holds the dataset's observation mean and
     std (+ 1e-3), and the spec fine-tuning loads from it normalises with them."""
-    import h5py
+    import dataclasses
+
+    from upq_jax import config as C
+    from upq_jax.pipeline import Stages, compile_ahead
+    from upq_jax.pipeline.datasets import stage_data
 
     base = ["pretrain", "--task", "hopper-medium", "--preset", "test", "--data.dataset", str(hopper_file),
             "--no-progress"]
@@ -667,4 +670,10 @@ def test_pretraining_with_normalised_observations_ships_its_constants_to_fine_tu
     np.testing.assert_allclose(meta["obs_mean"], obs.mean(axis=0), rtol=1e-6, atol=1e-6)
     np.testing.assert_allclose(meta["obs_std"], obs.std(axis=0) + 1e-3, rtol=1e-5)
     assert spec.obs_mean == tuple(meta["obs_mean"]) and spec.obs_std == tuple(meta["obs_std"])
-    assert PretrainConfig().normalize_obs is False  # the references' CQL: none
+    data, pre, fine = C.preset("test")
+    st = Stages("hopper-medium", "test", dataclasses.replace(data, dataset=str(hopper_file)),
+                dataclasses.replace(pre, normalize_obs=True), fine, tmp_path / "ahead", progress=False)
+    st.out.mkdir()
+    # the programs compiled beside the pretraining are for this very spec (else they go unused)
+    assert compile_ahead.agent_spec(st, stage_data(st, log=lambda *a: None)[0]) == spec
+    assert C.PretrainConfig().normalize_obs is False  # the references' CQL: none

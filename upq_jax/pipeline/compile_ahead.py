@@ -67,10 +67,7 @@ def compile_programs(st: Stages, dataset: Dataset) -> dict:
     sweep will call (`sweep.make_sweep`), for an ensemble of `st.pretrain`'s shape, and "spec":
     the agents' spec they compute with."""
     pre, cfg = st.pretrain, st.finetune
-    obs_dim, action_dim = env_dims(st.task)
-    spec = AgentSpec(obs_dim, action_dim, tuple(pre.hidden))
-    if pre.normalize_obs:  # as the pretrained ensemble's will be (`load_ensemble`)
-        spec = pretrain.obs_normalization(dataset, spec)
+    spec = agent_spec(st, dataset)
     sw = make_sweep(st, spec, pre.n_agents)
     offline = dataset.transitions
     states, hps = jax.eval_shape(lambda p: sweep_arrays(sw, p, offline), ensemble_shapes(spec, pre.n_agents))
@@ -83,6 +80,13 @@ def compile_programs(st: Stages, dataset: Dataset) -> dict:
         out["train_eval_fn"] = sw.train_eval_fn.lower(states, hps, offline, cfg.first_epoch_multiplier,
                                                       keys).compile()
     return out
+
+
+def agent_spec(st: Stages, dataset: Dataset) -> AgentSpec:
+    """The spec `pretrain.load_ensemble` will give the ensemble `st.pretrain` makes of `dataset`."""
+    obs_dim, action_dim = env_dims(st.task)
+    spec = AgentSpec(obs_dim, action_dim, tuple(st.pretrain.hidden))
+    return pretrain.obs_normalization(dataset, spec) if st.pretrain.normalize_obs else spec
 
 
 def ensemble_shapes(spec: AgentSpec, n_members: int) -> dict:
