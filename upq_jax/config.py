@@ -321,8 +321,7 @@ HASHED_UNLESS_AS_BEFORE = {"schedule": "sequential", "reset_each_epoch": False, 
 """fields added after stages existed -> the behaviour those stages had: hashed only where they
 differ from it, so a stage made before keeps its fingerprint (the schedule changes what a
 checkpoint holds, reset_each_epoch what a run collects, log_std_min what CQL's actor samples,
-normalize_obs what the networks see); a
-config.json without one of them had its value"""
+normalize_obs what the networks see); a config.json without one of them had its value"""
 
 
 def fingerprint(*parts) -> str:
