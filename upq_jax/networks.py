@@ -21,6 +21,7 @@ float32 in every mode, and so do the activations in the first three.
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 from functools import partial
 from typing import Literal
@@ -301,7 +302,7 @@ class AgentSpec:
             if not len(mean) == len(std) == self.obs_dim:
                 raise ValueError(f"AgentSpec.obs_mean and obs_std need obs_dim = {self.obs_dim} values each, "
                                  f"got {len(mean)} and {len(std)}")
-            if not all(s > 0 and s < float("inf") for s in std) or not all(abs(m) < float("inf") for m in mean):
+            if not all(math.isfinite(x) for x in mean + std) or min(std) <= 0:
                 raise ValueError("AgentSpec.obs_std must be positive and finite and obs_mean finite")
             object.__setattr__(self, "obs_mean", mean)
             object.__setattr__(self, "obs_std", std)
