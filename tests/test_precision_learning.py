@@ -95,6 +95,74 @@ def test_the_script_compares_fine_tuning_sweeps_from_one_published_pretraining(t
     (c,) = rec["comparisons"]
     assert c["precision"] == "float16-activations" and np.isfinite(c["final_return"]["se"])
     assert all(c[k]["epochs_compared"] == 2 for k in pl.FINETUNE_CURVES)
+    # the default run as the baseline folder: not rerun, the other precision's run the same as before
+    w, cut, base = cmd.index("--work"), cmd.index("--"), str(tmp_path / "work" / "default")
+    subprocess.run([*cmd[:w + 1], str(tmp_path / "work2"), *cmd[w + 2:cut], "--baseline-from", base, *cmd[cut:]],
+                   check=True, cwd=tmp_path, env={**os.environ, "UPQ_JAX_ENSEMBLE_DIR": str(tmp_path / "ens")})
+    again = json.loads(out.read_text())
+    assert not (tmp_path / "work2" / "default").exists() and again["baseline_from"] == base
+    assert again["runs"][0]["reused_from"] == base and again["runs"][0]["devices"]
+    assert again["runs"][0]["return_runs"] == rec["runs"][0]["return_runs"]
+    assert again["runs"][1]["return_runs"] == rec["runs"][1]["return_runs"]  # deterministic on one machine
+    (c2,) = again["comparisons"]
+    assert c2["speedup"] is None and c2["final_return"] == c["final_return"]
+
+
+def _finished_folder(path, stage, argv, **changes):
+    """A results folder as the pipeline leaves it, its config.json the settings `argv` runs with
+    (`changes`: "section.field" -> value written instead), its stage finished."""
+    from upq_jax import config as C
+    from upq_jax.cli import parse_run_args
+
+    args = parse_run_args(stage, argv)
+    cfg = {"task": args.task, "preset": args.preset,
+           **{sec: json.loads(json.dumps(C.to_dict(getattr(args, sec)))) for sec in ("data", "pretrain", "finetune")}}
+    for key, value in changes.items():
+        sec, field = key.split(".")
+        cfg[sec][field] = value
+    (path / stage).mkdir(parents=True)
+    (path / "config.json").write_text(json.dumps(cfg))
+    (path / stage / "done.json").write_text("{}")
+    return path
+
+
+def test_a_baseline_folder_must_be_the_baseline_precisions_run_with_the_other_runs_settings(tmp_path):
+    from pathlib import Path
+
+    opts = ["--finetune.seeds", "4"]
+    others = [pl.run_command("finetune", "hopper-medium", "paper", "float16-activations", Path("w"), opts, None)]
+    argv = ["--task", "hopper-medium", "--preset", "paper", *opts]
+    same = _finished_folder(tmp_path / "same", "finetune", argv, **{"finetune.precision": "default"})
+    assert pl.baseline_problem(same, "finetune", "hopper-medium", "default", others) is None
+    # a field added after the folder was written counts as its as-before value (normalize_obs off)
+    cfg = json.loads((same / "config.json").read_text())
+    del cfg["pretrain"]["normalize_obs"]
+    (same / "config.json").write_text(json.dumps(cfg))
+    assert pl.baseline_problem(same, "finetune", "hopper-medium", "default", others) is None
+    for name, changes, named in (
+            ("seeds", {"finetune.seeds": 2}, "finetune settings differ from the runs' in seeds (2 there, 4 here)"),
+            ("hidden", {"pretrain.hidden": [64, 64]}, "pretrain settings differ from the runs' in hidden"),
+            ("data", {"data.seed": 3}, "data settings differ from the runs' in seed (3 there, 0 here)"),
+            ("prec", {}, "its finetune ran at precision 'default', not the baseline's 'bfloat16'")):
+        folder = _finished_folder(tmp_path / name, "finetune", argv, **{"finetune.precision": "default", **changes})
+        baseline = "bfloat16" if name == "prec" else "default"
+        assert named in pl.baseline_problem(folder, "finetune", "hopper-medium", baseline, others)
+    problem = pl.baseline_problem(same, "finetune", "walker2d-medium", "default", others)
+    assert "a hopper-medium folder, not walker2d-medium" in problem
+    problem = pl.baseline_problem(same, "pretrain", "hopper-medium", "default", others)
+    assert "no finished pretrain stage there" in problem
+
+
+def test_a_run_on_other_data_than_the_baseline_is_named(tmp_path):
+    def folder(name, **data):
+        (tmp_path / name / "finetune").mkdir(parents=True)
+        (tmp_path / name / "finetune" / "stage.json").write_text(json.dumps({"data": {"path": f"/{name}", **data}}))
+        return tmp_path / name
+
+    base = folder("base", source="generated", n=1000, return_mean=12.5)
+    assert pl.data_problem(base, folder("same", source="generated", n=1000, return_mean=12.5), "finetune") is None
+    assert "return_mean 12.25 against 12.5" in pl.data_problem(base, folder("other", source="generated", n=1000,
+                                                                             return_mean=12.25), "finetune")
 
 
 def test_bad_arguments_are_one_line_errors(tmp_path, capsys):

@@ -98,14 +98,21 @@ def _check_device(kind: str) -> None:
         )
 
 
-def _pipeline(cmd: str, argv: list[str]) -> int:
-    from upq_jax import pipeline as P
-
+def parse_run_args(cmd: str, argv: list[str]) -> RunArgs:
+    """The settings `python -m upq_jax CMD ARGV...` would run with (CMD: pretrain, finetune or
+    run): the preset's defaults for the task, then argv's options; a bad option exits as tyro does."""
     data, pre, fine = C.preset(*_preset_from_argv(argv))
     default = RunArgs(data=data, pretrain=pre, finetune=fine)
     args = tyro.cli(RunArgs, args=argv, default=default, prog=f"python -m upq_jax {cmd}",
                     description=COMMANDS[cmd])
     C.preset(args.preset)  # validates the name
+    return args
+
+
+def _pipeline(cmd: str, argv: list[str]) -> int:
+    from upq_jax import pipeline as P
+
+    args = parse_run_args(cmd, argv)
     env, kind = parse_task(args.task)
     if kind is None:
         raise ValueError(f"task {args.task!r} names an environment but no dataset; e.g. {env}-medium-replay")

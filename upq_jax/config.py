@@ -324,6 +324,17 @@ checkpoint holds, reset_each_epoch what a run collects, log_std_min what CQL's a
 normalize_obs what the networks see); a config.json without one of them had its value"""
 
 
+def settings_differences(there: dict, here: dict) -> dict[str, tuple]:
+    """The fields in which two stage sections of config.json differ (dicts as config.json holds
+    them): field -> (there, here), every field compared but `UNHASHED`'s (they change neither
+    what is learned nor what a result means); a field one side lacks (added after it was
+    written) had its `HASHED_UNLESS_AS_BEFORE` value."""
+    keys = set(there) | set(here)
+    before = {k: v for k, v in HASHED_UNLESS_AS_BEFORE.items() if k in keys}
+    a, b = {**before, **there}, {**before, **here}
+    return {k: (a.get(k), b.get(k)) for k in sorted(keys) if a.get(k) != b.get(k) and k not in UNHASHED}
+
+
 def fingerprint(*parts) -> str:
     """A short stable hash of configs and plain values (what makes a cached stage reusable)."""
     def hashed(p):

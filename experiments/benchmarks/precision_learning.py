@@ -31,6 +31,13 @@ run's final return (its beta and seed beside it) and the return, critic-loss and
 of different betas learn differently, so each comparison is stratified by beta: the mean over
 betas of each beta's difference of means over seeds, against the standard error
 sqrt(sum of each beta's Welch variance) / betas.
+
+`--baseline-from DIR` takes a finished results folder (a published one, such as
+experiments/results/TASK) as the first precision's run instead of running it: its stage must have
+run at that precision, and its task, data and settings must be what the other runs get but for
+the stage's precision (checked before anything runs; its dataset against theirs after). Its
+curves and returns are compared as a run of this script's; being timed on another machine or
+day, it gets no speed-up (`precision_ab.py` times the precisions side by side).
 """
 
 from __future__ import annotations
@@ -44,9 +51,12 @@ from pathlib import Path
 
 import numpy as np
 
+from upq_jax import config as C
 from upq_jax.bench import record_header
 from upq_jax.checkpoint import read_jsonl, write_json
+from upq_jax.cli import parse_run_args
 from upq_jax.networks import PRECISIONS
+from upq_jax.pipeline.folder import SAME_DATA
 
 CURVES = ("critic_loss", "cql_gap", "q_data")
 FINETUNE_CURVES = ("return", "critic_loss", "q_mean")
@@ -122,6 +132,53 @@ def compare(base: dict, other: dict, stage: str) -> dict:
     return out
 
 
+def run_command(stage: str, task: str, preset: str, precision: str, folder: Path, extra: list[str],
+                pretrained_from: Path | None) -> list[str]:
+    """The `python -m upq_jax` arguments of one precision's run."""
+    cmd = ["-m", "upq_jax", stage, "--task", task, "--preset", preset, f"--{stage}.precision", precision,
+           "--out", str(folder), "--no-progress", *extra]
+    return cmd + (["--pretrained-from", str(pretrained_from)] if pretrained_from is not None else [])
+
+
+def baseline_problem(folder: Path, stage: str, task: str, precision: str, others: list[list[str]]) -> str | None:
+    """Why results folder `folder` cannot stand in for the baseline (`precision`) run of `stage`
+    beside the runs of `others` (their `python -m upq_jax` arguments), or None where it can: its
+    stage finished at that precision, on `task`, with each other run's settings but the precision."""
+    done, cfg_path = folder / stage / "done.json", folder / "config.json"
+    if not done.is_file() or not cfg_path.is_file():
+        return f"{folder}: no finished {stage} stage there (no {stage}/done.json or config.json)"
+    cfg = json.loads(cfg_path.read_text())
+    if cfg.get("task") != task:
+        return f"{folder}: a {cfg.get('task')} folder, not {task}"
+    if (cfg.get(stage) or {}).get("precision") != precision:
+        return (f"{folder}: its {stage} ran at precision {(cfg.get(stage) or {}).get('precision')!r}, not the "
+                f"baseline's {precision!r} (the first of --precisions)")
+    sections = ("data", "pretrain") + (("finetune",) if stage == "finetune" else ())
+    for cmd in others:
+        args = parse_run_args(stage, cmd[3:])
+        for sec in sections:
+            mine = json.loads(json.dumps(C.to_dict(getattr(args, sec))))
+            there = dict(cfg.get(sec) or {})
+            if sec == stage:
+                mine.pop("precision"), there.pop("precision", None)
+            differ = C.settings_differences(there, mine)
+            if differ:
+                return (f"{folder}: its {sec} settings differ from the runs' in "
+                        + ", ".join(f"{k} ({a!r} there, {b!r} here)" for k, (a, b) in differ.items()))
+    return None
+
+
+def data_problem(base: Path, folder: Path, stage: str) -> str | None:
+    """Why the dataset of `folder`'s stage is not the one `base`'s ran on (source, transitions,
+    return mean), or None."""
+    a, b = (json.loads((f / stage / "stage.json").read_text()).get("data") or {} for f in (base, folder))
+    differ = [k for k in SAME_DATA if a.get(k) != b.get(k)]
+    if differ:
+        return (f"{folder} ran on other data than --baseline-from {base}: "
+                + ", ".join(f"{k} {b.get(k)!r} against {a.get(k)!r}" for k in differ))
+    return None
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("out", type=Path, help="the record to write (JSON)")
@@ -136,6 +193,9 @@ def main(argv=None) -> int:
     p.add_argument("--stage", choices=["pretrain", "finetune"], default="pretrain")
     p.add_argument("--pretrained-from", type=Path, default=None,
                    help="(--stage finetune) the published results folder every precision fine-tunes from")
+    p.add_argument("--baseline-from", type=Path, default=None,
+                   help="a finished results folder (e.g. experiments/results/TASK) that is the first precision's "
+                        "run, not rerun: its task, data and settings must be the other runs' but for the precision")
     argv = sys.argv[1:] if argv is None else list(argv)
     cut = argv.index("--") if "--" in argv else len(argv)
     a, extra = p.parse_args(argv[:cut]), argv[cut + 1:]
@@ -147,25 +207,39 @@ def main(argv=None) -> int:
     if (a.stage == "finetune") != (a.pretrained_from is not None):
         p.error("--pretrained-from DIR goes with --stage finetune (the pretraining every precision starts from)")
     work = a.work or Path("results") / "precision_learning" / a.task / a.stage
+    commands = {prec: run_command(a.stage, a.task, a.preset, prec, work / prec, extra, a.pretrained_from)
+                for prec in a.precisions}
+    summary = run_summary if a.stage == "pretrain" else finetune_summary
     runs = []
-    for prec in a.precisions:
-        folder = work / prec
-        cmd = [sys.executable, "-m", "upq_jax", a.stage, "--task", a.task, "--preset", a.preset,
-               f"--{a.stage}.precision", prec, "--out", str(folder), "--no-progress", *extra]
-        if a.stage == "finetune":
-            cmd += ["--pretrained-from", str(a.pretrained_from)]
-        print(f"precision_learning: {prec}: {' '.join(cmd[1:])}", flush=True)
+    if a.baseline_from is not None:
+        problem = baseline_problem(a.baseline_from, a.stage, a.task, a.precisions[0],
+                                   [commands[prec] for prec in a.precisions[1:]])
+        if problem:
+            p.error(f"--baseline-from {problem}")
+        devices = a.baseline_from / a.stage / "devices.json"
+        runs.append({**summary(a.baseline_from, a.every), "process_s": None, "reused_from": str(a.baseline_from),
+                     "devices": json.loads(devices.read_text()) if devices.is_file() else None})
+    for prec in a.precisions[len(runs):]:
+        folder, cmd = work / prec, commands[prec]
+        print(f"precision_learning: {prec}: {' '.join(cmd)}", flush=True)
         t0 = time.perf_counter()
-        rc = subprocess.run(cmd).returncode
+        rc = subprocess.run([sys.executable, *cmd]).returncode
         if rc != 0:
-            print(f"precision_learning.py: `{' '.join(cmd[1:])}` exited with {rc}; no record written", file=sys.stderr)
+            print(f"precision_learning.py: `{' '.join(cmd)}` exited with {rc}; no record written", file=sys.stderr)
             return rc
-        summary = run_summary if a.stage == "pretrain" else finetune_summary
+        problem = data_problem(a.baseline_from, folder, a.stage) if a.baseline_from is not None else None
+        if problem:
+            print(f"precision_learning.py: {problem}; no record written", file=sys.stderr)
+            return 2
         runs.append({**summary(folder, a.every), "process_s": time.perf_counter() - t0})
     # the header after the runs: asking JAX for the device makes this process take it
     record = {**record_header("precision_learning"), "stage": a.stage, "task": a.task, "preset": a.preset,
               "extra_args": extra, **({"pretrained_from": str(a.pretrained_from)} if a.pretrained_from else {}),
+              **({"baseline_from": str(a.baseline_from)} if a.baseline_from else {}),
               "runs": runs, "comparisons": [compare(runs[0], r, a.stage) for r in runs[1:]]}
+    if a.baseline_from is not None:  # timed on another machine or day: no speed-up
+        for c in record["comparisons"]:
+            c["speedup"] = None
     write_json(a.out, record)
     brief = {k: v for k, v in record.items() if k != "runs"}
     print(json.dumps(brief, indent=1))

@@ -85,7 +85,7 @@ def _from_precision_learning(rec: dict | None) -> dict:
         return {}
     default = PretrainConfig().precision
     for r in rec["runs"]:
-        if r["precision"] == default and r.get("agents") == 4:
+        if r["precision"] == default and r.get("agents") == 4 and not r.get("reused_from"):  # timed here
             src = (f"precision_learning.json ({rec['date']}, {rec['commit']}): {rec['task']}, the whole pretraining "
                    f"run, {default} precision")
             return {"cql_4x1M_min": (r["minutes_4x1M"], src, rec["device"])}

@@ -55,10 +55,7 @@ def pretraining_differences(config: dict, pretrain: C.PretrainConfig) -> dict[st
     (they change neither what is learned nor what a result means); a field added since, which
     the folder lacks, had its `config.HASHED_UNLESS_AS_BEFORE` value."""
     mine = json.loads(json.dumps(C.to_dict(pretrain)))  # as config.json holds them (tuples as lists)
-    before = {k: v for k, v in C.HASHED_UNLESS_AS_BEFORE.items() if k in mine}
-    theirs = {**before, **(config.get("pretrain") or {})}
-    return {k: (theirs.get(k), mine.get(k)) for k in sorted(set(mine) | set(theirs))
-            if theirs.get(k) != mine.get(k) and k not in C.UNHASHED}
+    return C.settings_differences(config.get("pretrain") or {}, mine)
 
 
 def check_published(published: Path, st: Stages, info: DatasetInfo, ensembles: Path) -> tuple[dict, Path, str]:
