@@ -54,7 +54,7 @@ def summarise(folder: Path, dataset: Path | None = None) -> dict:
         "devices": json.loads((folder / "pretrain" / "devices.json").read_text())
         if (folder / "pretrain" / "devices.json").is_file() else None,
         # wall time per epoch after the first (which compiles); variants run at once share the machine
-        "epoch_s_median": float(np.median(np.diff([r["wall_s"] for r in rows]))) if len(rows) > 2 else None,
+        "epoch_s_median": float(np.median(np.diff([r["wall_s"] for r in rows]))) if len(rows) >= 2 else None,
     }
     cfg_path, info_path = folder / "config.json", folder / "dataset.json"
     if cfg_path.is_file():

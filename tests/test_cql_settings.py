@@ -27,7 +27,7 @@ def test_existing_folders_are_summarised_per_agent_with_the_bound_of_their_data(
     assert rec["bench"] == "cql_settings" and rec["summarised_from_folders"] and rec["ran_on"] == "here"
     v, rows = rec["variants"]["a"], read_jsonl(folder / "pretrain" / "metrics.jsonl")
     assert v["epochs_done"] == rows[-1]["epoch"] == 2
-    assert v["epoch_s_median"] is None  # two epochs: only the first, compiling one, to time
+    assert v["epoch_s_median"] == rows[1]["wall_s"] - rows[0]["wall_s"]  # epoch 2's (epoch 1 compiles)
     q = np.array([r["q_data"] for r in rows])
     np.testing.assert_allclose(v["q_data_absmax"], np.abs(q).max(axis=0))
     assert v["q_data_every10"] == {"2": rows[-1]["q_data"]}  # the last epoch's, as no 10th came
