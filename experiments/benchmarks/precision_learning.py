@@ -56,7 +56,7 @@ from upq_jax.bench import record_header
 from upq_jax.checkpoint import read_jsonl, write_json
 from upq_jax.cli import parse_run_args
 from upq_jax.networks import PRECISIONS
-from upq_jax.pipeline.folder import SAME_DATA
+from upq_jax.pipeline.folder import data_identity
 
 CURVES = ("critic_loss", "cql_gap", "q_data")
 FINETUNE_CURVES = ("return", "critic_loss", "q_mean")
@@ -150,9 +150,10 @@ def baseline_problem(folder: Path, stage: str, task: str, precision: str, others
     cfg = json.loads(cfg_path.read_text())
     if cfg.get("task") != task:
         return f"{folder}: a {cfg.get('task')} folder, not {task}"
-    if (cfg.get(stage) or {}).get("precision") != precision:
-        return (f"{folder}: its {stage} ran at precision {(cfg.get(stage) or {}).get('precision')!r}, not the "
-                f"baseline's {precision!r} (the first of --precisions)")
+    ran_at = (cfg.get(stage) or {}).get("precision")
+    if ran_at != precision:
+        return (f"{folder}: its {stage} ran at precision {ran_at!r}, not the baseline's {precision!r} "
+                "(the first of --precisions)")
     sections = ("data", "pretrain") + (("finetune",) if stage == "finetune" else ())
     for cmd in others:
         args = parse_run_args(stage, cmd[3:])
@@ -171,8 +172,8 @@ def baseline_problem(folder: Path, stage: str, task: str, precision: str, others
 def data_problem(base: Path, folder: Path, stage: str) -> str | None:
     """Why the dataset of `folder`'s stage is not the one `base`'s ran on (source, transitions,
     return mean), or None."""
-    a, b = (json.loads((f / stage / "stage.json").read_text()).get("data") or {} for f in (base, folder))
-    differ = [k for k in SAME_DATA if a.get(k) != b.get(k)]
+    a, b = (data_identity(json.loads((f / stage / "stage.json").read_text()).get("data") or {}) for f in (base, folder))
+    differ = [k for k in a if a[k] != b[k]]
     if differ:
         return (f"{folder} ran on other data than --baseline-from {base}: "
                 + ", ".join(f"{k} {b.get(k)!r} against {a.get(k)!r}" for k in differ))
