@@ -167,3 +167,26 @@ def test_vmap_over_runs():
     for a, b in zip(jax.tree.leaves(new.params), jax.tree.leaves(states.params), strict=True):
         np.testing.assert_array_equal(a[0], b[0])  # lr 0: unchanged
         assert not np.array_equal(a[1], b[1])
+
+
+@pytest.mark.parametrize("scheme", ["torch", "rlkit"])
+def test_init_schemes_draw_their_references_bounds(scheme):
+    """Hidden kernels U(+-b): torch (PyTorch's nn.Linear) b = 1/sqrt(fan_in); rlkit (Off2OnRL's
+    `fanin_init`, which reads a torch weight's output width) b = 1/sqrt(fan_out) = 1/16 at width
+    256. Hidden biases 0, the output layer U(+-3e-3) with bias 1 in both."""
+    obs_dim, action_dim = 17, 6
+    params = density.init(jax.random.key(0), density.DensityConfig(obs_dim, action_dim, (256, 256), scheme)).params
+    for name, fan_in in (("Dense_0", obs_dim + action_dim), ("Dense_1", 256)):
+        k = np.asarray(params[name]["kernel"])
+        bound = 1 / np.sqrt(fan_in if scheme == "torch" else k.shape[1])
+        # uniform draws: the largest of thousands within 1% of the bound, the std bound / sqrt(3)
+        assert np.abs(k).max() <= bound and np.abs(k).max() > 0.99 * bound, name
+        assert k.std() == pytest.approx(bound / np.sqrt(3), rel=0.03), name
+        np.testing.assert_array_equal(np.asarray(params[name]["bias"]), 0.0)
+    assert np.abs(np.asarray(params["Dense_2"]["kernel"])).max() <= 3e-3
+    np.testing.assert_array_equal(np.asarray(params["Dense_2"]["bias"]), 1.0)
+
+
+def test_unknown_init_scheme_is_one_line():
+    with pytest.raises(ValueError, match=r"unknown density-net initialisation 'xavier'; valid: torch, rlkit"):
+        density.DensityConfig(3, 2, init_scheme="xavier")

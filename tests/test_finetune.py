@@ -1,7 +1,9 @@
 """Fine-tuning loop: a sweep equals separate runs; resume equals an uninterrupted run."""
 
+import dataclasses
 import functools
 from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
 
 import jax
 import jax.numpy as jnp
@@ -10,6 +12,7 @@ import numpy as np
 import pytest
 from npref import arrays
 
+from upq_jax import config as C
 from upq_jax import pytree, replay
 from upq_jax.agents import upq
 from upq_jax.checkpoint import Checkpointer
@@ -17,6 +20,8 @@ from upq_jax.envs import make_env
 from upq_jax.envs.mujoco_backend import rows_to_f64
 from upq_jax.networks import AgentSpec
 from upq_jax.optim import adam_init
+from upq_jax.pipeline.settings import Stages
+from upq_jax.pipeline.sweep import make_sweep, sweep_arrays
 from upq_jax.replay import density
 from upq_jax.training import finetune as F
 from upq_jax.training import runner
@@ -268,3 +273,19 @@ def test_eval_returns_shape():
     st = F.init_runs(jax.random.split(jax.random.key(4), 2), AGENT, OFF, ENV, LOOP, capacity=100)
     ret = F.make_eval_fn(ENV, SPEC, 3)(st.agent.actor, jax.random.split(jax.random.key(0), 2))
     assert ret.shape == (2, 3) and np.all(np.isfinite(np.asarray(ret)))
+
+
+def test_the_sweeps_density_nets_start_as_the_setting_says():
+    """`--finetune.density-init` reaches every run's fresh density net (2 x 256): rlkit's first
+    layer is U(+-1/sqrt(256)), torch's U(+-1/sqrt(obs + action dims))."""
+    data, pre, fine = C.preset("test")
+    params = {"actor": AGENT.actor, "critic": AGENT.critic}
+    bounds = {}
+    for scheme in ("torch", "rlkit"):
+        st = Stages("hopper-medium", "test", data, pre, dataclasses.replace(fine, density_init=scheme), Path("unused"))
+        states, _ = sweep_arrays(make_sweep(st, SPEC, 3, env=ENV), params, OFF)
+        bounds[scheme] = float(jnp.abs(states.density.params["Dense_0"]["kernel"]).max())
+        assert states.density.config.init_scheme == scheme
+    fan_in = SPEC.obs_dim + SPEC.action_dim
+    assert 0.95 / 16 < bounds["rlkit"] <= 1 / 16
+    assert 0.95 / np.sqrt(fan_in) < bounds["torch"] <= 1 / np.sqrt(fan_in)

@@ -126,4 +126,10 @@ def test_the_sequential_schedule_keeps_the_fingerprints_of_stages_made_before_it
     fine = dataclasses.replace(fine, reset_each_epoch=False)
     assert C.fingerprint(data, dataclasses.replace(pre, precision="default"), fine) == "7d0e351b1413a3a6"
     assert C.fingerprint(dataclasses.replace(as_before, schedule="staggered"), "x") != "54be54de7f689b03"
+    assert C.fingerprint(dataclasses.replace(as_before, density_init="rlkit"), "x") != "54be54de7f689b03"
+    written_before = C.to_dict(as_before)
+    del written_before["density_init"]  # a config.json from before the field: its density nets started as torch's
+    assert C.settings_differences(written_before, C.to_dict(as_before)) == {}
+    assert C.settings_differences(written_before, C.to_dict(dataclasses.replace(as_before, density_init="rlkit"))) == {
+        "density_init": ("torch", "rlkit")}
     assert C.fingerprint(C.FinetuneConfig(), "x") != "54be54de7f689b03"  # fresh episodes each epoch: a new stage

@@ -160,6 +160,9 @@ class FinetuneConfig:
     """share of the replay's sampling mass the online data start with"""
     temperature: float = 5.0
     """temperature of the density-ratio priorities"""
+    density_init: Literal["torch", "rlkit"] = "torch"
+    """the density-ratio net's hidden kernels at the start: torch U(+-1/sqrt(fan_in)), or rlkit
+    Off2OnRL's own (its first layer U(+-1/16); docs/implementation.md)"""
     target: Literal["member", "ensemble"] = "member"
     """each member's own target Q (member) or the ensemble's mean target (ensemble)"""
     lr: float = 3e-4
@@ -317,11 +320,12 @@ UNHASHED = ("eval_on", "ckpt_every", "q_limit")
 under a new value (the fingerprint ignores them)"""
 
 HASHED_UNLESS_AS_BEFORE = {"schedule": "sequential", "reset_each_epoch": False, "log_std_min": -20.0,
-                           "normalize_obs": False}
+                           "normalize_obs": False, "density_init": "torch"}
 """fields added after stages existed -> the behaviour those stages had: hashed only where they
 differ from it, so a stage made before keeps its fingerprint (the schedule changes what a
 checkpoint holds, reset_each_epoch what a run collects, log_std_min what CQL's actor samples,
-normalize_obs what the networks see); a config.json without one of them had its value"""
+normalize_obs what the networks see, density_init where the density net starts); a config.json
+without one of them had its value"""
 
 
 def settings_differences(there: dict, here: dict) -> dict[str, tuple]:

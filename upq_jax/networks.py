@@ -71,6 +71,17 @@ def dot_general_for(precision: Precision):
 # (docs/implementation.md).
 _hidden_init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
 
+DensityInit = Literal["torch", "rlkit"]
+DENSITY_INITS = ("torch", "rlkit")
+
+
+def rlkit_fanin_init(key, shape, dtype=jnp.float32):
+    """rlkit's `fanin_init` of a hidden kernel: U(+-1/sqrt(torch weight.size()[0])), which for an
+    nn.Linear weight [out, in] is its output width (so U(+-1/16) at width 256, whatever the input
+    width); `shape` is flax's [in, out]."""
+    bound = 1.0 / math.sqrt(shape[-1])
+    return jax.random.uniform(key, shape, dtype, -bound, bound)
+
 
 def _uniform(scale: float):
     def init(key, shape, dtype=jnp.float32):
@@ -251,15 +262,22 @@ class TwinCritic(nn.Module):
 
 
 class DensityRatioNet(nn.Module):
-    """Off2OnRL's density-ratio net: ``(obs, action) -> w [...] >= 0`` (relu output, bias 1)."""
+    """Off2OnRL's density-ratio net: ``(obs, action) -> w [...] >= 0`` (relu output, bias 1).
+
+    `init_scheme` draws the hidden kernels: "torch" U(+-1/sqrt(fan_in)) (PyTorch's nn.Linear
+    default, this package's other networks'), "rlkit" Off2OnRL's own (`rlkit_fanin_init`: the
+    first layer U(+-1/16) at width 256 instead of U(+-1/sqrt(obs + action dims))); hidden biases
+    start at 0 in both, as in Off2OnRL's rlkit."""
 
     hidden: Sequence[int] = (256, 256)
+    init_scheme: DensityInit = "torch"
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:
         x = jnp.concatenate([obs, action], axis=-1)
+        kernel_init = rlkit_fanin_init if self.init_scheme == "rlkit" else _hidden_init
         for width in self.hidden:
-            x = nn.relu(nn.Dense(width, kernel_init=_hidden_init)(x))
+            x = nn.relu(nn.Dense(width, kernel_init=kernel_init)(x))
         out = nn.Dense(1, kernel_init=_uniform(3e-3), bias_init=nn.initializers.constant(1.0))(x)
         return nn.relu(out[..., 0])
 

@@ -80,7 +80,8 @@ def sweep_arrays(sw: Sweep, params: dict, offline) -> tuple[F.FinetuneState, F.F
     capacity = cfg.online_capacity or cfg.epochs * cfg.env_steps_per_epoch
     k_runs = base_keys(cfg)[0]
     run_keys = jax.numpy.stack([jax.random.fold_in(k_runs, r["seed"]) for r in sw.runs])
-    states = F.init_runs(run_keys, agent, offline, sw.env, sw.loop, capacity, cfg.init_online_fraction)
+    states = F.init_runs(run_keys, agent, offline, sw.env, sw.loop, capacity, cfg.init_online_fraction,
+                         density_init=cfg.density_init)
     hps = pytree.stack([
         F.FinetuneHParams(
             upq.UPQHParams.create(sw.env.action_dim, beta=r["beta"], gamma=cfg.gamma, tau=cfg.tau,

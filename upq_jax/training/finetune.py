@@ -96,12 +96,15 @@ def init_runs(
     capacity: int,
     init_online_fraction: float = 0.5,
     density_hidden: tuple[int, ...] = (256, 256),
+    density_init: str = "torch",
 ) -> FinetuneState:
-    """R runs (one per key [R]) starting from the same agent; leaves get a leading R axis."""
+    """R runs (one per key [R]) starting from the same agent; leaves get a leading R axis. Each
+    run's density-ratio net starts fresh, its hidden kernels drawn by `density_init`
+    (`networks.DensityRatioNet`)."""
     spec = agent.config.spec
     rep = replay.init(offline, capacity, init_online_fraction, loop.env_steps * loop.num_envs)
     rep = rep.replace(offline=None)
-    dcfg = density.DensityConfig(spec.obs_dim, spec.action_dim, density_hidden)
+    dcfg = density.DensityConfig(spec.obs_dim, spec.action_dim, density_hidden, density_init)
 
     def one(key):
         k_density, k_env, k_run = jax.random.split(key, 3)
