@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Literal
 
 from upq_jax.envs.core import DEFAULT_BACKEND
-from upq_jax.networks import Precision
+from upq_jax.networks import DensityInit, Precision
 
 Backend = Literal["mjx", "mujoco"]
 Sampling = Literal["balanced", "uniform", "symmetric"]
@@ -160,7 +160,7 @@ class FinetuneConfig:
     """share of the replay's sampling mass the online data start with"""
     temperature: float = 5.0
     """temperature of the density-ratio priorities"""
-    density_init: Literal["torch", "rlkit"] = "torch"
+    density_init: DensityInit = "torch"
     """the density-ratio net's hidden kernels at the start: torch U(+-1/sqrt(fan_in)), or rlkit
     Off2OnRL's own (its first layer U(+-1/16); docs/implementation.md)"""
     target: Literal["member", "ensemble"] = "member"
