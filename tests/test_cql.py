@@ -188,3 +188,32 @@ def test_normalised_agents_see_the_observation_less_its_mean_over_its_std():
         AgentSpec(4, 2, obs_mean=mean[:3], obs_std=std)
     with pytest.raises(ValueError, match="obs_std must be positive and finite"):
         AgentSpec(4, 2, obs_mean=mean, obs_std=(1.0, 0.0, 1.0, 1.0))
+
+
+def test_rlkit_init_starts_the_networks_as_the_official_cql_code():
+    """init_scheme "rlkit": every hidden kernel U(+-1/sqrt(its output width)) (rlkit's fanin_init
+    reads a torch weight's first dimension), hidden biases 0.1, the policy's output layer
+    U(+-1e-3) and the critics' U(+-3e-3), kernel and bias; "torch" (the default) is the spec's
+    own init, unchanged."""
+    spec = AgentSpec(17, 6, (256, 256))
+    key = jax.random.key(3)
+    torch = cql.init(key, cql.CQLConfig(spec))
+    k_actor, k_critic = jax.random.split(key)
+    for got, want in ((torch.actor, spec.init_actor(k_actor)), (torch.critic, spec.init_critic(k_critic))):
+        for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+            np.testing.assert_array_equal(a, b)
+    rl = cql.init(key, cql.CQLConfig(spec, init_scheme="rlkit"))
+    for tree, out_scale in ((rl.actor["MLP_0"], 1e-3), (rl.critic["VmapMLP_0"], 3e-3)):
+        for name in ("Dense_0", "Dense_1"):
+            k = np.asarray(tree[name]["kernel"])
+            bound = 1 / np.sqrt(k.shape[-1])  # 1/16 at width 256, the first layer's too
+            assert np.abs(k).max() <= bound and np.abs(k).max() > 0.99 * bound, name
+            assert k.std() == pytest.approx(bound / np.sqrt(3), rel=0.03), name
+            np.testing.assert_array_equal(np.asarray(tree[name]["bias"]), np.float32(0.1))
+        for part in ("kernel", "bias"):
+            x = np.abs(np.asarray(tree["Dense_2"][part]))
+            assert x.max() <= out_scale and x.max() > 0.5 * out_scale, part
+    np.testing.assert_array_equal(np.asarray(rl.target_critic["VmapMLP_0"]["Dense_0"]["kernel"]),
+                                  np.asarray(rl.critic["VmapMLP_0"]["Dense_0"]["kernel"]))
+    with pytest.raises(ValueError, match=r"unknown initialisation 'xavier'; valid: torch, rlkit"):
+        cql.CQLConfig(spec, init_scheme="xavier")

@@ -1,5 +1,6 @@
 """End to end through the CLI (preset `test`): results folder, caching, resume, user errors."""
 
+import dataclasses
 import json
 import os
 import re
@@ -15,9 +16,12 @@ import pytest
 from cli_runs import interrupt_then_resume, run, stand_in_epoch, write_random_hopper
 from scripts import ROOT
 
+from upq_jax import config as C
 from upq_jax.checkpoint import Checkpointer
+from upq_jax.networks import AgentSpec
 from upq_jax.pipeline import folder as results_folder
 from upq_jax.pipeline import placement
+from upq_jax.pipeline.stages import cql_config
 from upq_jax.training import pretrain as P
 from upq_jax.version import RESULTS_PATHS, __version__, source_commit
 
@@ -677,3 +681,15 @@ def test_pretraining_with_normalised_observations_ships_its_constants_to_fine_tu
     # the programs compiled beside the pretraining are for this very spec (else they go unused)
     assert compile_ahead.agent_spec(st, stage_data(st, log=lambda *a: None)[0]) == spec
     assert C.PretrainConfig().normalize_obs is False  # the references' CQL: none
+
+
+
+def test_the_pretraining_stage_gives_cql_every_setting_of_its_section():
+    """`stages.cql_config`: each CQL setting of --pretrain.* reaches the agents' config (the
+    non-default value of each, so a dropped one shows)."""
+    spec = AgentSpec(11, 3, (8, 8))
+    cfg = dataclasses.replace(C.PretrainConfig(), num_random=3, with_lagrange=True, deterministic_backup=False,
+                              next_actions_at="next_obs", bc_steps=7, net_init="rlkit")
+    got = cql_config(cfg, spec)
+    assert (got.spec, got.num_random, got.with_lagrange, got.deterministic_backup, got.next_actions_at,
+            got.bc_steps, got.init_scheme) == (spec, 3, True, False, "next_obs", 7, "rlkit")

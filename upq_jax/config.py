@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Literal
 
 from upq_jax.envs.core import DEFAULT_BACKEND
-from upq_jax.networks import DensityInit, Precision
+from upq_jax.networks import InitScheme, Precision
 
 Backend = Literal["mjx", "mujoco"]
 Sampling = Literal["balanced", "uniform", "symmetric"]
@@ -105,6 +105,10 @@ class PretrainConfig:
     """the networks see the observations less the dataset's mean, over its std + 1e-3 (CORL's
     state normalisation; the official CQL code and Off2OnRL have none); the ensemble keeps the
     two, so fine-tuning normalises alike (`upq_jax.networks.AgentSpec`)"""
+    net_init: InitScheme = "torch"
+    """how the actor and critics start: torch U(+-1/sqrt(fan_in)) (PyTorch's nn.Linear), or
+    rlkit as the official CQL code's (first layers U(+-1/16), hidden biases 0.1, output layers
+    U(+-1e-3) for the policy and U(+-3e-3) for the critics; docs/implementation.md)"""
     precision: Precision = "float16-activations"
     """matmul precision of the networks: float16-activations (float16 products and hidden
     layers, float32 accumulation, output layer, parameters and optimiser states: TF32's rounding
@@ -160,7 +164,7 @@ class FinetuneConfig:
     """share of the replay's sampling mass the online data start with"""
     temperature: float = 5.0
     """temperature of the density-ratio priorities"""
-    density_init: DensityInit = "torch"
+    density_init: InitScheme = "torch"
     """the density-ratio net's hidden kernels at the start: torch U(+-1/sqrt(fan_in)), or rlkit
     Off2OnRL's own (its first layer U(+-1/16); docs/implementation.md)"""
     target: Literal["member", "ensemble"] = "member"
@@ -320,12 +324,12 @@ UNHASHED = ("eval_on", "ckpt_every", "q_limit")
 under a new value (the fingerprint ignores them)"""
 
 HASHED_UNLESS_AS_BEFORE = {"schedule": "sequential", "reset_each_epoch": False, "log_std_min": -20.0,
-                           "normalize_obs": False, "density_init": "torch"}
+                           "normalize_obs": False, "density_init": "torch", "net_init": "torch"}
 """fields added after stages existed -> the behaviour those stages had: hashed only where they
 differ from it, so a stage made before keeps its fingerprint (the schedule changes what a
 checkpoint holds, reset_each_epoch what a run collects, log_std_min what CQL's actor samples,
-normalize_obs what the networks see, density_init where the density net starts); a config.json
-without one of them had its value"""
+normalize_obs what the networks see, density_init and net_init where the networks start); a
+config.json without one of them had its value"""
 
 
 def settings_differences(there: dict, here: dict) -> dict[str, tuple]:

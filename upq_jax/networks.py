@@ -71,8 +71,10 @@ def dot_general_for(precision: Precision):
 # (docs/implementation.md).
 _hidden_init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
 
-DensityInit = Literal["torch", "rlkit"]
-DENSITY_INITS = ("torch", "rlkit")
+InitScheme = Literal["torch", "rlkit"]
+INIT_SCHEMES = ("torch", "rlkit")
+"""how a network's hidden kernels start: "torch" U(+-1/sqrt(fan_in)) (PyTorch's nn.Linear), "rlkit"
+as the references' rlkit networks (`rlkit_fanin_init`)"""
 
 
 def rlkit_fanin_init(key, shape, dtype=jnp.float32):
@@ -88,6 +90,29 @@ def _uniform(scale: float):
         return jax.random.uniform(key, shape, dtype, -scale, scale)
 
     return init
+
+
+def rlkit_mlp_params(key, params: dict, hidden_bias: float, out_scale: float) -> dict:
+    """An `MLP`'s parameters ({"Dense_0": ..., "Dense_L": ...}, kernels [..., in, out], e.g. the
+    twin critic's [2, in, out]) drawn again as an rlkit `Mlp` draws its own: hidden kernels by
+    `rlkit_fanin_init`, hidden biases `hidden_bias`, the output layer's kernel and bias
+    U(+-out_scale). The official CQL code's networks: hidden biases 0.1, the critics' output
+    3e-3, the policy's (its mean and log-std heads) 1e-3."""
+    names = sorted(params, key=lambda n: int(n.rsplit("_", 1)[1]))
+    if not names or any(not n.startswith("Dense_") or set(params[n]) != {"kernel", "bias"} for n in names):
+        raise ValueError(f"not an MLP's parameters: {sorted(params)}")
+    keys = jax.random.split(key, 2 * len(names))
+    out = {}
+    for i, name in enumerate(names):
+        kernel, bias = params[name]["kernel"], params[name]["bias"]
+        if i < len(names) - 1:
+            out[name] = {"kernel": rlkit_fanin_init(keys[2 * i], kernel.shape, kernel.dtype),
+                         "bias": jnp.full(bias.shape, hidden_bias, bias.dtype)}
+        else:
+            draw = _uniform(out_scale)
+            out[name] = {"kernel": draw(keys[2 * i], kernel.shape, kernel.dtype),
+                         "bias": draw(keys[2 * i + 1], bias.shape, bias.dtype)}
+    return out
 
 
 def _bias_as_row(x: jax.Array, kernel: jax.Array, bias: jax.Array) -> tuple[jax.Array, jax.Array]:
@@ -270,7 +295,7 @@ class DensityRatioNet(nn.Module):
     start at 0 in both, as in Off2OnRL's rlkit."""
 
     hidden: Sequence[int] = (256, 256)
-    init_scheme: DensityInit = "torch"
+    init_scheme: InitScheme = "torch"
 
     @nn.compact
     def __call__(self, obs: jax.Array, action: jax.Array) -> jax.Array:

@@ -31,7 +31,7 @@ from upq_jax.agents import upq
 from upq_jax.bench import record_header
 from upq_jax.checkpoint import write_json
 from upq_jax.envs import make_env, parse_task
-from upq_jax.networks import DENSITY_INITS
+from upq_jax.networks import INIT_SCHEMES
 from upq_jax.pipeline.ensembles import resolve_ensemble
 from upq_jax.replay import density
 from upq_jax.training import finetune as F
@@ -104,7 +104,7 @@ def main(argv=None) -> int:
     p.add_argument("--size", type=int, default=100_000, help="transitions of a dataset generated for this")
     p.add_argument("--epochs", type=int, default=8)
     p.add_argument("--seeds", type=int, default=3)
-    p.add_argument("--schemes", nargs="+", choices=DENSITY_INITS, default=list(DENSITY_INITS))
+    p.add_argument("--schemes", nargs="+", choices=INIT_SCHEMES, default=list(INIT_SCHEMES))
     a = p.parse_args(argv)
     if a.epochs < 2 or a.seeds < 1 or a.size < 1:
         p.error(f"need --epochs >= 2, --seeds >= 1 and --size >= 1, got {a.epochs}, {a.seeds}, {a.size}")

@@ -24,9 +24,13 @@ from flax import struct
 
 from upq_jax.agents.checks import check_batch, check_scalar_hparams
 from upq_jax.distributions import tanh_gaussian_log_prob, tanh_gaussian_sample
-from upq_jax.networks import AgentSpec
+from upq_jax.networks import INIT_SCHEMES, AgentSpec, InitScheme, rlkit_mlp_params
 from upq_jax.optim import actor_critic_step, adam_init, adam_step
 from upq_jax.types import Transition
+
+RLKIT_HIDDEN_BIAS = 0.1  # the official CQL code's rlkit Mlp: b_init_value
+RLKIT_POLICY_OUT = 1e-3  # its TanhGaussianPolicy's init_w (mean and log-std heads)
+RLKIT_CRITIC_OUT = 3e-3  # its critics' (FlattenMlp) init_w
 
 
 @dataclasses.dataclass(frozen=True)
@@ -39,8 +43,13 @@ class CQLConfig:
     deterministic_backup: bool = True
     next_actions_at: Literal["obs", "next_obs"] = "obs"
     bc_steps: int = 40_000
+    init_scheme: InitScheme = "torch"
+    """how the networks start: torch (`AgentSpec`'s: PyTorch's nn.Linear) or rlkit (the official
+    CQL code's, `networks.rlkit_mlp_params`)"""
 
     def __post_init__(self):
+        if self.init_scheme not in INIT_SCHEMES:
+            raise ValueError(f"unknown initialisation {self.init_scheme!r}; valid: {', '.join(INIT_SCHEMES)}")
         if self.next_actions_at not in ("next_obs", "obs"):
             raise ValueError(f"next_actions_at must be 'next_obs' or 'obs', got {self.next_actions_at!r}")
         if self.num_random < 1:
@@ -101,10 +110,15 @@ class CQLState:
 
 
 def init(key: jax.Array, config: CQLConfig) -> CQLState:
-    """A fresh agent: target critic = critic, log alpha = log alpha' = 0."""
+    """A fresh agent: target critic = critic, log alpha = log alpha' = 0; the networks drawn by
+    `config.init_scheme`."""
     k_actor, k_critic = jax.random.split(key)
     actor = config.spec.init_actor(k_actor)
     critic = config.spec.init_critic(k_critic)
+    if config.init_scheme == "rlkit":  # the official CQL code's rlkit networks
+        k_a, k_c = jax.random.split(jax.random.fold_in(key, 1))
+        actor = {"MLP_0": rlkit_mlp_params(k_a, actor["MLP_0"], RLKIT_HIDDEN_BIAS, RLKIT_POLICY_OUT)}
+        critic = {"VmapMLP_0": rlkit_mlp_params(k_c, critic["VmapMLP_0"], RLKIT_HIDDEN_BIAS, RLKIT_CRITIC_OUT)}
     zero = jnp.zeros((), jnp.float32)
     return CQLState(
         actor=actor,

@@ -50,6 +50,12 @@ from upq_jax.training.evaluate import on_host
 from upq_jax.training.sharding import default_mesh
 
 
+def cql_config(cfg: C.PretrainConfig, spec: AgentSpec) -> cql.CQLConfig:
+    """The CQL agents' static settings of a pretraining stage with `spec`'s networks."""
+    return cql.CQLConfig(spec, cfg.num_random, cfg.with_lagrange, cfg.deterministic_backup, cfg.next_actions_at,
+                         cfg.bc_steps, cfg.net_init)
+
+
 def stage_pretrain(st: Stages, dataset: Dataset, info: DatasetInfo, log: Log = print) -> Path:
     cfg = st.pretrain
     data = data_fingerprint(info)
@@ -62,8 +68,7 @@ def stage_pretrain(st: Stages, dataset: Dataset, info: DatasetInfo, log: Log = p
     spec = AgentSpec(env.obs_dim, env.action_dim, cfg.hidden, cfg.precision, cfg.log_std_min)
     if cfg.normalize_obs:
         spec = pretrain.obs_normalization(dataset, spec)
-    ccfg = cql.CQLConfig(spec, cfg.num_random, cfg.with_lagrange, cfg.deterministic_backup,
-                         cfg.next_actions_at, cfg.bc_steps)
+    ccfg = cql_config(cfg, spec)
     hp = cql.CQLHParams.create(env.action_dim, actor_lr=cfg.actor_lr, critic_lr=cfg.critic_lr,
                                alpha_lr=cfg.actor_lr, min_q_weight=cfg.min_q_weight,
                                lagrange_threshold=cfg.lagrange_threshold)

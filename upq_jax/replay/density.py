@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from upq_jax.networks import DENSITY_INITS, DensityInit, DensityRatioNet, validate_dims
+from upq_jax.networks import INIT_SCHEMES, DensityRatioNet, InitScheme, validate_dims
 from upq_jax.optim import adam_init, adam_step
 from upq_jax.types import Transition
 
@@ -33,14 +33,14 @@ class DensityConfig:
     obs_dim: int
     action_dim: int
     hidden: tuple[int, ...] = (256, 256)
-    init_scheme: DensityInit = "torch"  # the hidden kernels' initialisation (`DensityRatioNet`)
+    init_scheme: InitScheme = "torch"  # the hidden kernels' initialisation (`DensityRatioNet`)
 
     def __post_init__(self):
         hidden = validate_dims("DensityConfig", self.obs_dim, self.action_dim, self.hidden)
         object.__setattr__(self, "hidden", hidden)
-        if self.init_scheme not in DENSITY_INITS:
+        if self.init_scheme not in INIT_SCHEMES:
             raise ValueError(f"unknown density-net initialisation {self.init_scheme!r}; valid: "
-                             f"{', '.join(DENSITY_INITS)}")
+                             f"{', '.join(INIT_SCHEMES)}")
 
     @property
     def net(self) -> DensityRatioNet:
