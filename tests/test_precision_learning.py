@@ -166,13 +166,42 @@ def test_a_run_on_other_data_than_the_baseline_is_named(tmp_path):
 
 
 def test_bad_arguments_are_one_line_errors(tmp_path, capsys):
-    for bad, named in ((["--precisions", "default"], "--precisions default: give two or more distinct"),
+    for bad, named in ((["--precisions", "default"], "--values default: give two or more distinct precision"),
                        (["--stage", "finetune"], "--pretrained-from DIR goes with --stage finetune"),
                        (["--pretrained-from", str(tmp_path)], "--pretrained-from DIR goes with --stage finetune"),
-                       (["--precisions", "default", "fp8"], "--precisions default fp8"),
-                       (["--precisions", "bfloat16", "bfloat16"], "--precisions bfloat16 bfloat16"),
+                       (["--precisions", "default", "fp8"], "--values default fp8"),
+                       (["--precisions", "bfloat16", "bfloat16"], "--values bfloat16 bfloat16"),
+                       (["--setting", "density_init", "--values", "torch", "rlkit"],
+                        "--setting density_init is a finetune setting, not --stage pretrain's"),
+                       (["--setting", "net_init", "--values", "torch", "xavier"],
+                        "--values torch xavier: give two or more distinct net_init values of torch, rlkit"),
                        (["--every", "0"], "--every 0: must be at least 1")):
         with pytest.raises(SystemExit) as e:
             pl.main([str(tmp_path / "x.json"), *bad])
         assert e.value.code == 2 and named in capsys.readouterr().err.strip().splitlines()[-1]
     assert not (tmp_path / "x.json").exists()
+
+
+def test_another_setting_is_compared_as_the_precision_is(tmp_path):
+    """--setting density_init: the runs get --finetune.density-init; a published folder made
+    before the field existed is the torch baseline (its as-before value), one at rlkit is not;
+    the summaries carry the setting's value."""
+    from pathlib import Path
+
+    opts = ["--finetune.seeds", "4"]
+    cmd = pl.run_command("finetune", "hopper-medium", "paper", "rlkit", Path("w"), opts, None, "density_init")
+    assert cmd[cmd.index("--finetune.density-init") + 1] == "rlkit" and "--finetune.precision" not in cmd
+    argv = ["--task", "hopper-medium", "--preset", "paper", *opts]
+    before = _finished_folder(tmp_path / "before", "finetune", argv)
+    cfg = json.loads((before / "config.json").read_text())
+    del cfg["finetune"]["density_init"]
+    (before / "config.json").write_text(json.dumps(cfg))
+    assert pl.baseline_problem(before, "finetune", "hopper-medium", "torch", [cmd], "density_init") is None
+    assert pl.value_of(cfg["finetune"], "density_init") == "torch"
+    at_rlkit = _finished_folder(tmp_path / "rlkit", "finetune", argv, **{"finetune.density_init": "rlkit"})
+    problem = pl.baseline_problem(at_rlkit, "finetune", "hopper-medium", "torch", [cmd], "density_init")
+    assert "its finetune ran at density_init 'rlkit', not the baseline's 'torch'" in problem
+    # the other runs' settings but the compared one: a precision that differs is named
+    other = _finished_folder(tmp_path / "prec", "finetune", argv, **{"finetune.precision": "float32"})
+    problem = pl.baseline_problem(other, "finetune", "hopper-medium", "torch", [cmd], "density_init")
+    assert "finetune settings differ from the runs' in precision ('float32' there, 'default' here)" in problem

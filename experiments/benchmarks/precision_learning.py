@@ -1,4 +1,5 @@
-"""A stage at two matmul precisions, whole runs: what is learned and how long it takes.
+"""A stage at two matmul precisions (or two values of another setting), whole runs: what is
+learned and how long it takes.
 
     python experiments/benchmarks/precision_learning.py OUT.json [--task walker2d-medium]
         [--work DIR] [--precisions default bfloat16] [--preset paper] [--every K] [-- ARGS...]
@@ -38,6 +39,12 @@ run at that precision, and its task, data and settings must be what the other ru
 the stage's precision (checked before anything runs; its dataset against theirs after). Its
 curves and returns are compared as a run of this script's; being timed on another machine or
 day, it gets no speed-up (`precision_ab.py` times the precisions side by side).
+
+`--setting density_init --values torch rlkit` (with `--stage finetune`) or `--setting net_init
+--values torch rlkit` (pretraining) compares two values of that setting the same way (the
+network initialisations, `networks.InitScheme`); the record is then `<setting>_learning`, each
+run's and comparison's "value" the setting's (a folder made before the field existed had its
+`config.HASHED_UNLESS_AS_BEFORE` value).
 """
 
 from __future__ import annotations
@@ -47,6 +54,7 @@ import json
 import subprocess
 import sys
 import time
+import typing
 from pathlib import Path
 
 import numpy as np
@@ -60,10 +68,24 @@ from upq_jax.pipeline.folder import data_identity
 
 CURVES = ("critic_loss", "cql_gap", "q_data")
 FINETUNE_CURVES = ("return", "critic_loss", "q_mean")
+SETTINGS = {"precision": ("pretrain", "finetune"), "density_init": ("finetune",), "net_init": ("pretrain",)}
+"""the settings this script compares -> the stages whose section holds them"""
+SECTIONS = {"pretrain": C.PretrainConfig, "finetune": C.FinetuneConfig}
 
 
-def run_summary(folder: Path, every: int) -> dict:
-    """What one precision's pretraining folder records: time, final returns, curves."""
+def setting_values(stage: str, setting: str) -> tuple[str, ...]:
+    """The values `setting` of `stage`'s config section may take (its Literal's)."""
+    return typing.get_args(typing.get_type_hints(SECTIONS[stage])[setting])
+
+
+def value_of(section: dict, setting: str):
+    """A config.json section's value of `setting` (a field added since: its as-before value)."""
+    return section.get(setting, C.HASHED_UNLESS_AS_BEFORE.get(setting))
+
+
+def run_summary(folder: Path, every: int, setting: str = "precision") -> dict:
+    """What one precision's (or `setting` value's) pretraining folder records: time, final
+    returns, curves."""
     rows = read_jsonl(folder / "pretrain" / "metrics.jsonl")
     done = json.loads((folder / "pretrain" / "done.json").read_text())
     config = json.loads((folder / "config.json").read_text())["pretrain"]
@@ -71,7 +93,8 @@ def run_summary(folder: Path, every: int) -> dict:
     updates = config["epochs"] * config["steps_per_epoch"]
     picked = [r for r in rows if r["epoch"] % every == 0 or r["epoch"] == rows[-1]["epoch"]]
     return {
-        "folder": str(folder), "precision": config["precision"], "agents": config["n_agents"],
+        "folder": str(folder), "precision": config["precision"], "value": value_of(config, setting),
+        "agents": config["n_agents"],
         "updates_per_agent": updates, "wall_s": rows[-1]["wall_s"],
         "minutes_4x1M": rows[-1]["wall_s"] / 60 * 1e6 / updates,
         "final_epoch": final.get("epoch"), "return_agents": list(map(float, final["return_agents"])),
@@ -81,15 +104,17 @@ def run_summary(folder: Path, every: int) -> dict:
     }
 
 
-def finetune_summary(folder: Path, every: int) -> dict:
-    """What one precision's fine-tuning folder records: time, each run's final return, curves."""
+def finetune_summary(folder: Path, every: int, setting: str = "precision") -> dict:
+    """What one precision's (or `setting` value's) fine-tuning folder records: time, each run's
+    final return, curves."""
     rows = read_jsonl(folder / "finetune" / "metrics.jsonl")
     done = json.loads((folder / "finetune" / "done.json").read_text())
     config = json.loads((folder / "config.json").read_text())["finetune"]
     evals = [r for r in rows if "return" in r]
     picked = [r for r in rows if all(k in r for k in FINETUNE_CURVES) and (r["epoch"] % every == 0 or r is rows[-1])]
     return {
-        "folder": str(folder), "precision": config["precision"], "runs": done["runs"],
+        "folder": str(folder), "precision": config["precision"], "value": value_of(config, setting),
+        "runs": done["runs"],
         "strata": [float(r["beta"]) for r in done["runs"]], "epochs": config["epochs"],
         "wall_s": done["wall_s"], "minutes_200_epochs": done["wall_s"] / 60 * 200 / config["epochs"],
         "final_epoch": evals[-1]["epoch"], "return_runs": list(map(float, evals[-1]["return"])),
@@ -118,7 +143,8 @@ def compare(base: dict, other: dict, stage: str) -> dict:
     (fine-tuning runs stratified by their beta)."""
     final, curves = {"pretrain": ("return_agents", CURVES), "finetune": ("return_runs", FINETUNE_CURVES)}[stage]
     strata = base.get("strata")
-    out = {"baseline": base["precision"], "precision": other["precision"],
+    out = {"baseline": base.get("value", base["precision"]), "value": other.get("value", other["precision"]),
+           "precision": other["precision"],
            "speedup": base["wall_s"] / other["wall_s"],
            "final_return": within_spread(base[final], other[final], strata)}
     epochs_b = {e: i for i, e in enumerate(base["curves"]["epoch"])}
@@ -132,28 +158,30 @@ def compare(base: dict, other: dict, stage: str) -> dict:
     return out
 
 
-def run_command(stage: str, task: str, preset: str, precision: str, folder: Path, extra: list[str],
-                pretrained_from: Path | None) -> list[str]:
-    """The `python -m upq_jax` arguments of one precision's run."""
-    cmd = ["-m", "upq_jax", stage, "--task", task, "--preset", preset, f"--{stage}.precision", precision,
-           "--out", str(folder), "--no-progress", *extra]
+def run_command(stage: str, task: str, preset: str, value: str, folder: Path, extra: list[str],
+                pretrained_from: Path | None, setting: str = "precision") -> list[str]:
+    """The `python -m upq_jax` arguments of one precision's (or `setting` value's) run."""
+    flag = f"--{stage}.{setting.replace('_', '-')}"
+    cmd = ["-m", "upq_jax", stage, "--task", task, "--preset", preset, flag, value, "--out", str(folder),
+           "--no-progress", *extra]
     return cmd + (["--pretrained-from", str(pretrained_from)] if pretrained_from is not None else [])
 
 
-def baseline_problem(folder: Path, stage: str, task: str, precision: str, others: list[list[str]]) -> str | None:
-    """Why results folder `folder` cannot stand in for the baseline (`precision`) run of `stage`
-    beside the runs of `others` (their `python -m upq_jax` arguments), or None where it can: its
-    stage finished at that precision, on `task`, with each other run's settings but the precision."""
+def baseline_problem(folder: Path, stage: str, task: str, value: str, others: list[list[str]],
+                     setting: str = "precision") -> str | None:
+    """Why results folder `folder` cannot stand in for the baseline run (`setting` at `value`) of
+    `stage` beside the runs of `others` (their `python -m upq_jax` arguments), or None where it
+    can: its stage finished at that value, on `task`, with each other run's settings but that one."""
     done, cfg_path = folder / stage / "done.json", folder / "config.json"
     if not done.is_file() or not cfg_path.is_file():
         return f"{folder}: no finished {stage} stage there (no {stage}/done.json or config.json)"
     cfg = json.loads(cfg_path.read_text())
     if cfg.get("task") != task:
         return f"{folder}: a {cfg.get('task')} folder, not {task}"
-    ran_at = (cfg.get(stage) or {}).get("precision")
-    if ran_at != precision:
-        return (f"{folder}: its {stage} ran at precision {ran_at!r}, not the baseline's {precision!r} "
-                "(the first of --precisions)")
+    ran_at = value_of(cfg.get(stage) or {}, setting)
+    if ran_at != value:
+        return (f"{folder}: its {stage} ran at {setting} {ran_at!r}, not the baseline's {value!r} "
+                "(the first of --values)")
     sections = ("data", "pretrain") + (("finetune",) if stage == "finetune" else ())
     for cmd in others:
         args = parse_run_args(stage, cmd[3:])
@@ -161,7 +189,7 @@ def baseline_problem(folder: Path, stage: str, task: str, precision: str, others
             mine = json.loads(json.dumps(C.to_dict(getattr(args, sec))))
             there = dict(cfg.get(sec) or {})
             if sec == stage:
-                mine.pop("precision"), there.pop("precision", None)
+                mine.pop(setting), there.pop(setting, None)
             differ = C.settings_differences(there, mine)
             if differ:
                 return (f"{folder}: its {sec} settings differ from the runs' in "
@@ -185,10 +213,13 @@ def main(argv=None) -> int:
     p.add_argument("out", type=Path, help="the record to write (JSON)")
     p.add_argument("--task", default="walker2d-medium")
     p.add_argument("--work", type=Path, default=None,
-                   help="where the runs' results folders go (WORK/<precision>; reused when complete; "
-                        "default results/precision_learning/<task>/<stage>, as the pipeline's results/<task>)")
-    p.add_argument("--precisions", nargs="+", default=["default", "bfloat16"],
-                   help=f"the first is the baseline; valid: {', '.join(PRECISIONS)}")
+                   help="where the runs' results folders go (WORK/<value>; reused when complete; "
+                        "default results/<setting>_learning/<task>/<stage>, as the pipeline's results/<task>)")
+    p.add_argument("--setting", choices=list(SETTINGS), default="precision",
+                   help="what the runs differ in (density_init: --stage finetune; net_init: pretrain)")
+    p.add_argument("--values", "--precisions", nargs="+", default=None, dest="values",
+                   help=f"the setting's values, the first the baseline (precision: default bfloat16 unless given; "
+                        f"valid: {', '.join(PRECISIONS)})")
     p.add_argument("--preset", default="paper", help="the pipeline's preset (summary.py reads paper records only)")
     p.add_argument("--every", type=int, default=10, help="keep every k-th epoch of the curves in the record")
     p.add_argument("--stage", choices=["pretrain", "finetune"], default="pretrain")
@@ -200,29 +231,34 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     cut = argv.index("--") if "--" in argv else len(argv)
     a, extra = p.parse_args(argv[:cut]), argv[cut + 1:]
-    bad = [x for x in a.precisions if x not in PRECISIONS]
-    if bad or len(set(a.precisions)) != len(a.precisions) or len(a.precisions) < 2:
-        p.error(f"--precisions {' '.join(a.precisions)}: give two or more distinct of {', '.join(PRECISIONS)}")
+    if a.stage not in SETTINGS[a.setting]:
+        p.error(f"--setting {a.setting} is a {' or '.join(SETTINGS[a.setting])} setting, not --stage {a.stage}'s")
+    valid = setting_values(a.stage, a.setting)
+    values = a.values or (["default", "bfloat16"] if a.setting == "precision" else list(valid))
+    if any(x not in valid for x in values) or len(set(values)) != len(values) or len(values) < 2:
+        p.error(f"--values {' '.join(values)}: give two or more distinct {a.setting} values of {', '.join(valid)}")
     if a.every < 1:
         p.error(f"--every {a.every}: must be at least 1")
     if (a.stage == "finetune") != (a.pretrained_from is not None):
         p.error("--pretrained-from DIR goes with --stage finetune (the pretraining every precision starts from)")
-    work = a.work or Path("results") / "precision_learning" / a.task / a.stage
-    commands = {prec: run_command(a.stage, a.task, a.preset, prec, work / prec, extra, a.pretrained_from)
-                for prec in a.precisions}
+    name = f"{a.setting}_learning"
+    work = a.work or Path("results") / name / a.task / a.stage
+    commands = {v: run_command(a.stage, a.task, a.preset, v, work / v, extra, a.pretrained_from, a.setting)
+                for v in values}
     summary = run_summary if a.stage == "pretrain" else finetune_summary
     runs = []
     if a.baseline_from is not None:
-        problem = baseline_problem(a.baseline_from, a.stage, a.task, a.precisions[0],
-                                   [commands[prec] for prec in a.precisions[1:]])
+        problem = baseline_problem(a.baseline_from, a.stage, a.task, values[0], [commands[v] for v in values[1:]],
+                                   a.setting)
         if problem:
             p.error(f"--baseline-from {problem}")
         devices = a.baseline_from / a.stage / "devices.json"
-        runs.append({**summary(a.baseline_from, a.every), "process_s": None, "reused_from": str(a.baseline_from),
+        runs.append({**summary(a.baseline_from, a.every, a.setting), "process_s": None,
+                     "reused_from": str(a.baseline_from),
                      "devices": json.loads(devices.read_text()) if devices.is_file() else None})
-    for prec in a.precisions[len(runs):]:
-        folder, cmd = work / prec, commands[prec]
-        print(f"precision_learning: {prec}: {' '.join(cmd)}", flush=True)
+    for v in values[len(runs):]:
+        folder, cmd = work / v, commands[v]
+        print(f"{name}: {v}: {' '.join(cmd)}", flush=True)
         t0 = time.perf_counter()
         rc = subprocess.run([sys.executable, *cmd]).returncode
         if rc != 0:
@@ -232,9 +268,9 @@ def main(argv=None) -> int:
         if problem:
             print(f"precision_learning.py: {problem}; no record written", file=sys.stderr)
             return 2
-        runs.append({**summary(folder, a.every), "process_s": time.perf_counter() - t0})
+        runs.append({**summary(folder, a.every, a.setting), "process_s": time.perf_counter() - t0})
     # the header after the runs: asking JAX for the device makes this process take it
-    record = {**record_header("precision_learning"), "stage": a.stage, "task": a.task, "preset": a.preset,
+    record = {**record_header(name), "setting": a.setting, "stage": a.stage, "task": a.task, "preset": a.preset,
               "extra_args": extra, **({"pretrained_from": str(a.pretrained_from)} if a.pretrained_from else {}),
               **({"baseline_from": str(a.baseline_from)} if a.baseline_from else {}),
               "runs": runs, "comparisons": [compare(runs[0], r, a.stage) for r in runs[1:]]}
