@@ -24,7 +24,7 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from functools import partial
-from typing import Literal
+from typing import Literal, get_args
 
 import flax.linen as nn
 import jax
@@ -72,9 +72,15 @@ def dot_general_for(precision: Precision):
 _hidden_init = nn.initializers.variance_scaling(1.0 / 3.0, "fan_in", "uniform")
 
 InitScheme = Literal["torch", "rlkit"]
-INIT_SCHEMES = ("torch", "rlkit")
 """how a network's hidden kernels start: "torch" U(+-1/sqrt(fan_in)) (PyTorch's nn.Linear), "rlkit"
 as the references' rlkit networks (`rlkit_fanin_init`)"""
+INIT_SCHEMES = get_args(InitScheme)
+
+
+def check_init_scheme(scheme: str, what: str = "initialisation") -> None:
+    """A one-line error unless `scheme` is one of `INIT_SCHEMES` (`what` names the setting)."""
+    if scheme not in INIT_SCHEMES:
+        raise ValueError(f"unknown {what} {scheme!r}; valid: {', '.join(INIT_SCHEMES)}")
 
 
 def rlkit_fanin_init(key, shape, dtype=jnp.float32):

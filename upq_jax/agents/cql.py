@@ -24,7 +24,7 @@ from flax import struct
 
 from upq_jax.agents.checks import check_batch, check_scalar_hparams
 from upq_jax.distributions import tanh_gaussian_log_prob, tanh_gaussian_sample
-from upq_jax.networks import INIT_SCHEMES, AgentSpec, InitScheme, rlkit_mlp_params
+from upq_jax.networks import AgentSpec, InitScheme, check_init_scheme, rlkit_mlp_params
 from upq_jax.optim import actor_critic_step, adam_init, adam_step
 from upq_jax.types import Transition
 
@@ -48,8 +48,7 @@ class CQLConfig:
     CQL code's, `networks.rlkit_mlp_params`)"""
 
     def __post_init__(self):
-        if self.init_scheme not in INIT_SCHEMES:
-            raise ValueError(f"unknown initialisation {self.init_scheme!r}; valid: {', '.join(INIT_SCHEMES)}")
+        check_init_scheme(self.init_scheme)
         if self.next_actions_at not in ("next_obs", "obs"):
             raise ValueError(f"next_actions_at must be 'next_obs' or 'obs', got {self.next_actions_at!r}")
         if self.num_random < 1:

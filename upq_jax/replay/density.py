@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from upq_jax.networks import INIT_SCHEMES, DensityRatioNet, InitScheme, validate_dims
+from upq_jax.networks import DensityRatioNet, InitScheme, check_init_scheme, validate_dims
 from upq_jax.optim import adam_init, adam_step
 from upq_jax.types import Transition
 
@@ -38,9 +38,7 @@ class DensityConfig:
     def __post_init__(self):
         hidden = validate_dims("DensityConfig", self.obs_dim, self.action_dim, self.hidden)
         object.__setattr__(self, "hidden", hidden)
-        if self.init_scheme not in INIT_SCHEMES:
-            raise ValueError(f"unknown density-net initialisation {self.init_scheme!r}; valid: "
-                             f"{', '.join(INIT_SCHEMES)}")
+        check_init_scheme(self.init_scheme, "density-net initialisation")
 
     @property
     def net(self) -> DensityRatioNet:
