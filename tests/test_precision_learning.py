@@ -149,6 +149,14 @@ def test_a_baseline_folder_must_be_the_baseline_precisions_run_with_the_other_ru
         assert named in pl.baseline_problem(folder, "finetune", "hopper-medium", baseline, others)
     problem = pl.baseline_problem(same, "finetune", "walker2d-medium", "default", others)
     assert "a hopper-medium folder, not walker2d-medium" in problem
+    # episodes that ran on across epochs: another protocol on hopper, the same episodes on halfcheetah
+    cheetah = [pl.run_command("finetune", "halfcheetah-medium", "paper", "float16-activations", Path("w"), opts, None)]
+    for task, runs, differs in (("hopper-medium", others, True), ("halfcheetah-medium", cheetah, False)):
+        carried = {"finetune.precision": "default", "finetune.reset_each_epoch": False}
+        folder = _finished_folder(tmp_path / f"carried-{task}", "finetune",
+                                  ["--task", task, "--preset", "paper", *opts], **carried)
+        problem = pl.baseline_problem(folder, "finetune", task, "default", runs)
+        assert (problem is not None and "reset_each_epoch (False there, True here)" in problem) == differs, problem
     problem = pl.baseline_problem(same, "pretrain", "hopper-medium", "default", others)
     assert "no finished pretrain stage there" in problem
 

@@ -65,6 +65,7 @@ from upq_jax.checkpoint import read_jsonl, write_json
 from upq_jax.cli import parse_run_args
 from upq_jax.networks import PRECISIONS
 from upq_jax.pipeline.folder import data_identity
+from upq_jax.pipeline.report import episodes_reset_matters
 
 CURVES = ("critic_loss", "cql_gap", "q_data")
 FINETUNE_CURVES = ("return", "critic_loss", "q_mean")
@@ -171,7 +172,9 @@ def baseline_problem(folder: Path, stage: str, task: str, value: str, others: li
                      setting: str = "precision") -> str | None:
     """Why results folder `folder` cannot stand in for the baseline run (`setting` at `value`) of
     `stage` beside the runs of `others` (their `python -m upq_jax` arguments), or None where it
-    can: its stage finished at that value, on `task`, with each other run's settings but that one."""
+    can: its stage finished at that value, on `task`, with each other run's settings but that one
+    (and but `reset_each_epoch` where the task's episodes are the same either way,
+    `report.episodes_reset_matters`)."""
     done, cfg_path = folder / stage / "done.json", folder / "config.json"
     if not done.is_file() or not cfg_path.is_file():
         return f"{folder}: no finished {stage} stage there (no {stage}/done.json or config.json)"
@@ -190,6 +193,8 @@ def baseline_problem(folder: Path, stage: str, task: str, value: str, others: li
             there = dict(cfg.get(sec) or {})
             if sec == stage:
                 mine.pop(setting), there.pop(setting, None)
+            if sec == "finetune" and not episodes_reset_matters(task, mine["env_steps_per_epoch"]):
+                mine.pop("reset_each_epoch"), there.pop("reset_each_epoch", None)  # the same episodes either way
             differ = C.settings_differences(there, mine)
             if differ:
                 return (f"{folder}: its {sec} settings differ from the runs' in "

@@ -73,6 +73,13 @@ def superseded(config: dict, dataset: dict) -> list[str]:
     return why
 
 
+def episodes_reset_matters(task: str, env_steps_per_epoch: int) -> bool:
+    """Whether `FinetuneConfig.reset_each_epoch` changes what a run on `task` collects: not where
+    no episode can terminate and an epoch is a whole number of time limits (each epoch starts
+    fresh episodes either way)."""
+    return SPECS[parse_task(task)[0]].can_terminate or env_steps_per_epoch % MAX_EPISODE_STEPS != 0
+
+
 def finetune_superseded(config: dict) -> list[str]:
     """Why a results folder's fine-tuning (its config.json) was made by an older protocol than
     today's; empty if it was not: episodes that ran on across epochs where each epoch now starts
@@ -85,8 +92,8 @@ def finetune_superseded(config: dict) -> list[str]:
     if fine.get("reset_each_epoch", before) == C.FinetuneConfig().reset_each_epoch:
         return []
     steps = fine.get("env_steps_per_epoch", C.FinetuneConfig().env_steps_per_epoch)
-    if not SPECS[parse_task(config["task"])[0]].can_terminate and steps % MAX_EPISODE_STEPS == 0:
-        return []  # every episode lasts the time limit: each epoch starts fresh ones either way
+    if not episodes_reset_matters(config["task"], steps):
+        return []
     return ["fine-tuning's episodes ran on across epochs (now each epoch starts fresh ones, as Off2OnRL's)"]
 
 
