@@ -7,8 +7,10 @@ LOCK   := requirements.lock
 TASK   ?= walker2d-medium-replay
 PRESET ?= paper
 ARGS   ?=
-# pytest workers: one per core, at most 4 (each holds a few GB of compiled programs)
-WORKERS ?= -n auto --maxprocesses 4
+# pytest workers: one per core, at most 4 (each holds a few GB of compiled programs); each test
+# file runs on one worker, so the programs its tests share compile once (the fast tier on 2
+# cores: 4 min 43 s against 5 min 35 s with the tests dealt out one by one)
+WORKERS ?= -n auto --maxprocesses 4 --dist loadfile
 
 .PHONY: install lock test test-all mutants run table1 bench lint clean
 
