@@ -683,7 +683,6 @@ def test_pretraining_with_normalised_observations_ships_its_constants_to_fine_tu
     assert C.PretrainConfig().normalize_obs is False  # the references' CQL: none
 
 
-
 def test_the_pretraining_stage_gives_cql_every_setting_of_its_section():
     """`stages.cql_config`: each CQL setting of --pretrain.* reaches the agents' config (the
     non-default value of each, so a dropped one shows)."""
